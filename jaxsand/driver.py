@@ -3,11 +3,15 @@
 Each frame is one jitted chunk ``jaxsand.step.advance`` of ``steps_per_frame`` steps. After each
 chunk the diagnostics flags are checked on the host (``jaxsand.errors.check``), and the finished
 frame is written to disk at once, so a run that fails later keeps every frame it finished;
-summary.json is written at the end, or with the error before it is re-raised.
+summary.json is written at the end, or with the error before it is re-raised. The one size a run
+grows by itself is the rows of wall images (``Config.wall_capacity``), which follow how much of
+the material is near the walls: a chunk that needed more is run again from its start with
+WALL_GROWTH times the rows it needed (one more compilation).
 """
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from pathlib import Path
@@ -24,6 +28,8 @@ from .render import preview
 from .scene import Scene
 from .state import SAND, WATER, State
 from .step import advance_jit, initialize_jit
+
+WALL_GROWTH = 1.5  # a chunk that overflowed the wall images is rerun with this x the rows needed
 
 
 class Result(NamedTuple):
@@ -44,18 +50,39 @@ def _counts(kind: np.ndarray) -> dict:
     return {"water": water, "sand": sand, "total": water + sand}
 
 
-def _diagnostics(diag: Diagnostics, scene: Scene) -> dict:
+def _diagnostics(diag: Diagnostics, scene: Scene, cfg, max_clusters: int) -> dict:
+    """The summary's diagnostics of the accumulated ``diag``; ``sand`` is None without sand.
+
+    sand.n_rigid, sand.n_clusters   rigid sand particles and rigid clusters of the last step
+    sand.max_n_clusters             most rigid clusters at the end of any frame
+    sand.cluster_rounds             most label-propagation rounds one step's cluster search took
+    """
     d = jax.device_get(diag)
+    has_sand = bool(np.any(np.asarray(scene.state.kind) == SAND))
+    sand = {
+        "n_rigid": int(d.n_rigid),
+        "n_clusters": int(d.n_clusters),
+        "max_n_clusters": max(max_clusters, int(d.n_clusters)),
+        "cluster_rounds": int(d.cluster_rounds),
+    }
     return {
         "max_neighbors": int(d.max_neighbors),
         "neighbor_capacity": scene.cfg.neighbor_capacity,
+        "wall_images": int(d.wall_images),
+        "wall_capacity": cfg.image_rows,
         "max_occupancy": int(d.max_occupancy),
         "cell_capacity": scene.cfg.cell_capacity,
         "max_speed": float(d.max_speed),
         "max_compression": float(d.max_compression),
         "rebuilds": int(d.rebuilds),
         "kinetic_energy": float(d.kinetic_energy),
+        "sand": sand if has_sand else None,
     }
+
+
+def _more_wall_rows(cfg, diag: Diagnostics):
+    """cfg with WALL_GROWTH times the wall-image rows ``diag`` needed."""
+    return cfg.replace(wall_capacity=math.ceil(WALL_GROWTH * int(diag.wall_images)))
 
 
 def simulate(scene: Scene, out_dir: str | Path | None = None, progress: bool = True) -> Result:
@@ -85,6 +112,7 @@ def simulate(scene: Scene, out_dir: str | Path | None = None, progress: bool = T
     wall0 = time.perf_counter()
     run_s, compile_s = 0.0, 0.0
     total = None
+    max_clusters = 0  # most rigid clusters at the end of a frame
 
     def finish(error: str | None) -> dict:
         summary.update(
@@ -93,7 +121,9 @@ def simulate(scene: Scene, out_dir: str | Path | None = None, progress: bool = T
             wall_time_s=time.perf_counter() - wall0,
             compile_s=compile_s,
             ms_per_step=1e3 * run_s / summary["steps"] if summary["steps"] else None,
-            diagnostics=_diagnostics(total, scene) if total is not None else None,
+            diagnostics=(
+                _diagnostics(total, scene, cfg, max_clusters) if total is not None else None
+            ),
             error=error,
         )
         if out is not None:
@@ -102,6 +132,9 @@ def simulate(scene: Scene, out_dir: str | Path | None = None, progress: bool = T
 
     try:
         state, total = initialize_jit(scene.state, params, cfg)
+        while int(total.flags) & errors.IMAGE_OVERFLOW:
+            cfg = _more_wall_rows(cfg, total)
+            state, total = initialize_jit(scene.state, params, cfg)
         errors.check(total, cfg, where="initial state")
         frames.append(frame_from_state(state, 0.0))
         if writer is not None:
@@ -116,10 +149,20 @@ def simulate(scene: Scene, out_dir: str | Path | None = None, progress: bool = T
             for k in range(1, scene.n_frames + 1):
                 t = k * scene.frame_every
                 r0 = time.perf_counter()
-                state, diag = jax.block_until_ready(advance(state, params))
-                run_s += time.perf_counter() - r0
+                start, recompile_s = state, 0.0
+                state, diag = jax.block_until_ready(advance(start, params))
+                while int(diag.flags) & errors.IMAGE_OVERFLOW:
+                    cfg = _more_wall_rows(cfg, diag)
+                    bar.write(f"frame {k}: [neighbors] wall_capacity raised to {cfg.image_rows}")
+                    c0 = time.perf_counter()
+                    advance = advance_jit.lower(start, params, cfg, spf).compile()
+                    recompile_s += time.perf_counter() - c0
+                    state, diag = jax.block_until_ready(advance(start, params))
+                compile_s += recompile_s
+                run_s += time.perf_counter() - r0 - recompile_s
                 summary["steps"] += spf
                 total = errors.merge(total, diag)
+                max_clusters = max(max_clusters, int(diag.n_clusters))
                 errors.check(diag, cfg, where=f"frame {k}, t = {t:.4g} s")
                 frames.append(frame_from_state(state, t))
                 if writer is not None:

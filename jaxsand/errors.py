@@ -16,6 +16,7 @@ CELL_OVERFLOW = 2
 POOL_EXHAUSTED = 4
 NOT_FINITE = 8
 UNSTABLE_DT = 16
+IMAGE_OVERFLOW = 32
 
 
 class SimulationError(RuntimeError):
@@ -36,6 +37,7 @@ class Diagnostics(NamedTuple):
     n_rigid           rigid sand particles (thesis eq. 10) in the last step
     n_clusters        rigid clusters in the last step
     cluster_rounds    most label-propagation rounds one step's cluster search took
+    wall_images       most wall-image rows one step needed (for ``wall_capacity``)
     """
 
     flags: jnp.ndarray
@@ -49,6 +51,7 @@ class Diagnostics(NamedTuple):
     n_rigid: jnp.ndarray
     n_clusters: jnp.ndarray
     cluster_rounds: jnp.ndarray
+    wall_images: jnp.ndarray
 
 
 def merge(a: Diagnostics, b: Diagnostics) -> Diagnostics:
@@ -66,6 +69,7 @@ def merge(a: Diagnostics, b: Diagnostics) -> Diagnostics:
         n_rigid=b.n_rigid,
         n_clusters=b.n_clusters,
         cluster_rounds=jnp.maximum(a.cluster_rounds, b.cluster_rounds),
+        wall_images=jnp.maximum(a.wall_images, b.wall_images),
     )
 
 
@@ -100,6 +104,13 @@ def check(diag: Diagnostics, cfg, capacity: int | None = None, where: str = "") 
         msgs.append(
             f"search cell overflow: a cell holds {need} particles but neighbors.cell_capacity is "
             f"{cfg.cell_capacity}; raise [neighbors] cell_capacity to at least {need}"
+        )
+    if flags & IMAGE_OVERFLOW:
+        need = int(np.max(np.asarray(diag.wall_images)))
+        msgs.append(
+            f"wall image overflow: {need} particle-wall images were needed but "
+            f"neighbors.wall_capacity is {cfg.image_rows}; raise [neighbors] wall_capacity to at "
+            f"least {need}"
         )
     if flags & POOL_EXHAUSTED:
         need = int(np.max(np.asarray(diag.pool_requests)))

@@ -12,7 +12,13 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from . import kernels
-from .boundary import wall_density, wall_pressure_acceleration, wall_viscous_acceleration
+from .boundary import (
+    Images,
+    find_images,
+    image_density,
+    image_pressure_acceleration,
+    wall_viscous_acceleration,
+)
 from .neighbors import FAR, pad, pair_sum
 from .params import Config, Params
 from .state import SAND, WATER, State
@@ -65,9 +71,14 @@ def rest_density(state: State, params: Params) -> jnp.ndarray:
     return jnp.where(state.kind == SAND, params.sand_density, params.water_density)
 
 
-def density_summation(state: State, params: Params, cfg: Config) -> jnp.ndarray:
-    """Thesis eq. (6): ρ_i = Σ_j m_j W̄(x_ij) including i itself, plus the walls' share, a
-    continuum at the particle's own rest density. [C]."""
+def wall_images(state: State, cfg: Config) -> Images:
+    """The wall images of the particles of ``state`` (``boundary.find_images``)."""
+    return find_images(state.x, state.alive, safe_support(state), cfg)
+
+
+def density_summation(state: State, params: Params, cfg: Config, images: Images | None = None):
+    """Thesis eq. (6): ρ_i = Σ_j m_j W̄(x_ij) including i itself, plus the share of the wall
+    images (``boundary.image_density``). [C]. ``images`` defaults to ``wall_images(state)``."""
     x_pad = pad(state.x, FAR)
     h = safe_support(state)
     uniform = cfg.uniform_support
@@ -80,9 +91,9 @@ def density_summation(state: State, params: Params, cfg: Config) -> jnp.ndarray:
 
     rho = pair_sum(term, state.nbr, own, other, cfg.pair_loop)
     rho = rho + state.mass * kernels.w(0.0, h, cfg.dim)
-    rho0 = rest_density(state, params)
-    rho = rho + wall_density(state.x, h, rho0, cfg)
-    return jnp.where(state.alive, rho, rho0)
+    images = wall_images(state, cfg) if images is None else images
+    rho = rho + image_density(state.x, h, state.mass, state.nbr, images, cfg)
+    return jnp.where(state.alive, rho, rest_density(state, params))
 
 
 def tait_pressure(rho: jnp.ndarray, rho0, sound_speed, gamma: float) -> jnp.ndarray:
@@ -194,9 +205,12 @@ def pair_acceleration(o: PairSide, t: PairSide, params: Params, cfg: Config) -> 
     return cx[..., None] * g.x_ij + cv[..., None] * v_ij
 
 
-def water_acceleration(state: State, rho, p, params: Params, cfg: Config) -> jnp.ndarray:
+def water_acceleration(
+    state: State, rho, p, params: Params, cfg: Config, images: Images | None = None
+) -> jnp.ndarray:
     """[C, d] acceleration of water particles from eqs. (4)–(5), artificial viscosity, surface
-    tension and the walls. Zero on non-water slots."""
+    tension and the walls (their images' pressure, ``boundary.image_pressure_acceleration``, and
+    viscosity). Zero on non-water slots. ``images`` defaults to ``wall_images(state)``."""
     water = state.kind == WATER
     own = pair_side(state, rho, p, cfg, padded=False)
     other = pair_side(state, rho, p, cfg, padded=True)
@@ -204,8 +218,9 @@ def water_acceleration(state: State, rho, p, params: Params, cfg: Config) -> jnp
         lambda o, t: pair_acceleration(o, t, params, cfg), state.nbr, own, other, cfg.pair_loop
     )
     h = safe_support(state)
-    acc = acc + wall_pressure_acceleration(
-        state.x, h, rho, p, params.water_density, cfg, params.gravity
+    images = wall_images(state, cfg) if images is None else images
+    acc = acc + image_pressure_acceleration(
+        state.x, h, rho, p, state.mass, state.nbr, images, cfg, params.gravity
     )
     acc = acc + wall_viscous_acceleration(
         state.x,

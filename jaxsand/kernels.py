@@ -60,19 +60,13 @@ def grad_w_sym_factor(r, h_i, h_j, dim: int):
     return 0.5 * (grad_w_factor(r, h_i, dim) + grad_w_factor(r, h_j, dim))
 
 
-def _plane_integral(q: np.ndarray, dim: int, weight=None) -> np.ndarray:
-    """h · ∫ W dA over a plane (a line in 2D) at distance q·h from the kernel centre; [n].
-
-    With ``weight(q, rr)`` (rr = r/h), the integrand is (1 − rr)^3 · weight instead of the shape
-    of W: the same plane sum for other radial functions of the kernel.
-    """
+def _plane_integral(q: np.ndarray, dim: int, weight) -> np.ndarray:
+    """h · ∫ (1 − r/h)^3 · weight(q, r/h) dA over a plane (a line in 2D) at distance q·h from the
+    kernel centre: a plane sum of a radial function of the Wendland kernel's gradient; [n]."""
     qa = np.minimum(np.abs(q), 1.0)[:, None]
     s = np.linspace(0.0, 1.0, 1001)[None, :] * np.sqrt(1.0 - qa * qa)  # [n, m]
     rr = np.sqrt(qa * qa + s * s)
-    if weight is None:
-        shape = np.clip(1.0 - rr, 0.0, None) ** 4 * (1.0 + 4.0 * rr)
-    else:
-        shape = np.clip(1.0 - rr, 0.0, None) ** 3 * weight(qa, rr)
+    shape = np.clip(1.0 - rr, 0.0, None) ** 3 * weight(qa, rr)
     if dim == 2:
         return 2.0 * SIGMA[2] * np.trapezoid(shape, s, axis=1)
     return 2.0 * np.pi * SIGMA[3] * np.trapezoid(s * shape, s, axis=1)
@@ -80,35 +74,24 @@ def _plane_integral(q: np.ndarray, dim: int, weight=None) -> np.ndarray:
 
 @functools.cache
 def wall_tables(dim: int, delta: float, n: int = 1025) -> tuple[np.ndarray, ...]:
-    """Kernel sums over the wall side of a flat wall, for the walls of ``boundary.py``.
+    """Artificial-viscosity sums over the wall side of a flat wall (``boundary.py``).
 
-    The wall side is filled with fixed layers of the fluid's own lattice, each a continuum in the
-    directions along the wall, at depths (k + ½)Δx behind it (δ = Δx/h). For a particle at distance
-    d = q·h in front of the wall:
-      φ(q)  = Σ_k δ · a(q + z_k)              the wall's share of the density sum (eq. 6), per ρ0
-      g0(q) = Σ_k δ · (−a'(q + z_k)) = −dφ/dq  so that Σ_wall ∇W dV = −(g0(q)/h) n (eq. 4)
-      g1(q) = Σ_k δ · (q + z_k)(−a'(q + z_k))  the same weighted by the layer's distance / h
-    with z_k = (k + ½)δ and a(z) = h ∫_plane(z·h) W dA. g1 carries the hydrostatic part of the
-    layers' pressure (``boundary.wall_pressure_acceleration``), and
+    The wall side is filled with fixed layers of the material's own lattice at rest, each a
+    continuum in the directions along the wall, at depths (k + ½)Δx behind it (δ = Δx/h). For a
+    particle at distance d = q·h in front of the wall:
       vn(q) = Σ_k δ · h² ∫_plane 20 σ_d/h^(d+2) (1 − r/h)^3 · z²/(r² + 0.01 (h/2)²) dA
       vt(q) = the same with z² replaced by the mean square of one tangential component over the
               half of the plane a particle moves towards (¼ s² in 3D, ½ s² in 2D; s in-plane)
-    the normal and tangential parts of Monaghan's artificial viscosity against layers at rest
-    (``boundary.wall_viscous_acceleration``).
-    Returns (q [n] on [−δ/2, 1], φ [n], g0 [n], g1 [n], vn [n], vt [n]).
+    with z = q + z_k, z_k = (k + ½)δ: the normal and tangential parts of Monaghan's artificial
+    viscosity against the layers (``boundary.wall_viscous_acceleration``).
+    Returns (q [n] on [−δ/2, 1], vn [n], vt [n]).
     """
     q = np.linspace(-0.5 * delta, 1.0, n)
-    fine = np.linspace(0.0, 1.0, 4097)
-    slope = -np.gradient(_plane_integral(fine, dim), fine)  # −a'(z) on [0, 1]
     layers = (np.arange(int(np.ceil(1.0 / delta)) + 2) + 0.5) * delta
-    phi, g0, g1, vn, vt = (np.zeros(n) for _ in range(5))
+    vn, vt = np.zeros(n), np.zeros(n)
     share = 0.5 if dim == 2 else 0.25
     for z in layers:
         dist = q + z
-        phi += delta * _plane_integral(dist, dim)
-        da = np.interp(dist, fine, slope, right=0.0)
-        g0 += delta * da
-        g1 += delta * dist * da
         vn += (
             delta
             * 20.0
@@ -121,4 +104,4 @@ def wall_tables(dim: int, delta: float, n: int = 1025) -> tuple[np.ndarray, ...]
                 dist, dim, weight=lambda qk, rr: share * (rr * rr - qk * qk) / (rr * rr + 0.0025)
             )
         )
-    return q, phi, g0, g1, vn, vt
+    return q, vn, vt

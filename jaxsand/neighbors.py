@@ -126,8 +126,9 @@ def pad(field: jnp.ndarray, fill: float) -> jnp.ndarray:
 def pair_sum(fn, nbr: jnp.ndarray, own, other, mode: str = "scan"):
     """Σ_j fn(own_i, other_j) over each particle's neighbor list.
 
-    nbr [C, K]; ``own`` a pytree of [C, ...] arrays; ``other`` a pytree of [C+1, ...] arrays padded
-    with ``pad`` so that empty slots (index C) contribute zero. ``fn`` maps row-aligned pytrees of
+    nbr [R, K] (R = C, or any number of rows, such as the wall images of ``boundary``); ``own`` a
+    pytree of [R, ...] arrays; ``other`` a pytree of [C+1, ...] arrays padded with ``pad`` so that
+    empty slots (index C) contribute zero. ``fn`` maps row-aligned pytrees of
     [C, ...] (or [C, K, ...]) arrays to a pytree of contributions. ``mode="scan"`` loops over the K
     slots (less memory traffic on CPU); ``"dense"`` gathers all [C, K] pairs at once.
     """
@@ -140,7 +141,9 @@ def pair_sum(fn, nbr: jnp.ndarray, own, other, mode: str = "scan"):
         oth = jax.tree.map(lambda a: a[col], other)
         return jax.tree.map(jnp.add, acc, fn(own, oth)), None
 
-    col0 = jax.tree.map(lambda a: a[: nbr.shape[0]], other)
+    col0 = jax.tree.map(
+        lambda a: jax.ShapeDtypeStruct((nbr.shape[0],) + a.shape[1:], a.dtype), other
+    )
     init = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(fn, own, col0))
     acc, _ = jax.lax.scan(body, init, nbr.T)
     return acc

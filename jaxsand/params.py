@@ -81,6 +81,9 @@ class Config:
     gamma              Tait exponent (eq. 7)
     pair_loop          "scan" (loop over neighbor slots) or "dense" (one [C, K] gather)
     smooth_yield       relax the Mohr–Coulomb switch into a sigmoid (for gradients w.r.t. c, φ)
+    wall_capacity      rows of wall images (``boundary.find_images``): one per particle near a
+                       face, edge or corner; None allows every particle S of them (S = 3 in 2D,
+                       7 in 3D)
     uniform_support    every particle has the support ``support`` (no adaptive sampling): pair
                        terms then use one kernel of that constant radius, which equals the
                        shooting–gathering average and costs half as much
@@ -100,6 +103,7 @@ class Config:
     pair_loop: str = "scan"
     smooth_yield: bool = False
     uniform_support: bool = True
+    wall_capacity: int | None = None
 
     def __post_init__(self):
         if self.dim not in (2, 3):
@@ -113,6 +117,13 @@ class Config:
     def search_radius(self) -> float:
         """Neighbor search radius: the largest support plus the Verlet skin."""
         return self.support + self.skin
+
+    @property
+    def image_rows(self) -> int:
+        """Rows of wall images: ``wall_capacity``, or (2^d − 1) per particle slot."""
+        if self.wall_capacity is not None:
+            return self.wall_capacity
+        return (2**self.dim - 1) * self.capacity
 
     @property
     def grid_shape(self) -> tuple[int, ...]:

@@ -50,7 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import fluid, kernels
-from .boundary import wall_pressure_acceleration
+from .boundary import image_pressure_acceleration
 from .fluid import pair_geometry, tait_pressure
 from .neighbors import FAR, pad, pair_sum
 from .params import Config, Params
@@ -619,8 +619,14 @@ def pressure_acceleration(state: State, rho, p, cfg: Config) -> PressureTerms:
     vol = m_sand / rho_safe
     h = jnp.where(sand, state.h, 1.0)
     own = (state.x, h, q)
-    other = (pad(state.x, FAR), pad(state.h, 1.0), pad(m_sand, 0.0), pad(q, 0.0), pad(vol, 0.0),
-             pad(p, 0.0))
+    other = (
+        pad(state.x, FAR),
+        pad(state.h, 1.0),
+        pad(m_sand, 0.0),
+        pad(q, 0.0),
+        pad(vol, 0.0),
+        pad(p, 0.0),
+    )
 
     def term(o, t):
         x_i, h_i, q_i = o
@@ -663,10 +669,14 @@ def water_force_on_sand(state: State, rho, p, params: Params, cfg: Config) -> jn
     water = state.kind == WATER
     rho_safe = jnp.where(state.alive & (rho > 0), rho, 1.0)
     own = fluid.pair_side(state, rho_safe, p, cfg, padded=False)
-    other = fluid.pair_side(state._replace(mass=jnp.where(water, state.mass, 0.0)), rho_safe, p,
-                            cfg, padded=True)
+    other = fluid.pair_side(
+        state._replace(mass=jnp.where(water, state.mass, 0.0)), rho_safe, p, cfg, padded=True
+    )
     acc = pair_sum(
-        lambda o, t: fluid.pair_acceleration(o, t, params, cfg), state.nbr, own, other,
+        lambda o, t: fluid.pair_acceleration(o, t, params, cfg),
+        state.nbr,
+        own,
+        other,
         cfg.pair_loop,
     )
     return jnp.where(sand[:, None], state.mass[:, None] * acc, 0.0)
@@ -683,12 +693,12 @@ def floor_friction(x, v, wall_acc, dt, friction, cfg: Config) -> jnp.ndarray:
     For each face (cfg.lower / cfg.upper of every axis, inward normal n) and each particle within
     WALL_CONTACT · Δx of it, the normal impulse per unit mass this step is
         j_n = Δt · max(a_wall·n, 0) + max(−v·n, 0) · [x + Δt v crosses the face],
-    the wall's pressure push (``boundary.wall_pressure_acceleration``) plus the approach velocity
-    the wall will remove from a particle that would cross it. The tangential velocity
-    v_t = v − (v·n) n is reduced by min(|v_t|, μ j_n) along −v_t/|v_t| (μ = ``friction``, traced,
-    e.g. tan φ): kinetic friction μ N while sliding, and static friction that stops but never
-    reverses the motion, so sand at rest on a floor stays at rest. Faces are applied one after
-    another (edges, corners).
+    the push of the wall images' pressure (``boundary.image_pressure_acceleration``) plus the
+    approach velocity the wall will remove from a particle that would cross it. The tangential
+    velocity v_t = v − (v·n) n is reduced by min(|v_t|, μ j_n) along −v_t/|v_t| (μ = ``friction``,
+    traced, e.g. tan φ): kinetic friction μ N while sliding, and static friction that stops but
+    never reverses the motion, so sand at rest on a floor stays at rest. Faces are applied one
+    after another (edges, corners).
     x, v (the velocity after all other accelerations), wall_acc [C, d] -> Δv [C, d].
     """
     lo = jnp.asarray(cfg.lower, x.dtype)
@@ -745,14 +755,14 @@ class SandDiagnostics(NamedTuple):
     n_sand: jnp.ndarray
 
 
-def sand_stage(state: State, rho, force_other, params: Params, cfg: Config, dt=None):
+def sand_stage(state: State, rho, force_other, params: Params, cfg: Config, dt=None, images=None):
     """One step of the sand (thesis fig. 3.3, MODEL.md §3.3): stresses, yield, clusters, motion.
 
     rho [C]: densities of this step (``fluid.density_summation``).
     force_other [C, d]: every force on the particles in N that is not sand–sand stress or the
     walls' pressure: gravity m g, damping, the sand–water coupling ``water_force_on_sand``, ...
     (only sand rows are read).
-    dt: the step (default cfg.dt).
+    dt: the step (default cfg.dt). images: the wall images (default ``fluid.wall_images``).
 
       1. p (eq. 7) and, in one pass (``pressure_acceleration``), the pressure acceleration a_p
          (eqs. 19–20 with σ = −pI) and the confining pressure p̄; a_p += the walls' pressure and
@@ -786,8 +796,17 @@ def sand_stage(state: State, rho, force_other, params: Params, cfg: Config, dt=N
     rho_s = jnp.where(sand & (rho > 0), rho, params.sand_density)
     m_safe = jnp.where(sand & (state.mass > 0), state.mass, 1.0)
     pt = pressure_acceleration(state, rho_s, p, cfg)
-    a_wall = wall_pressure_acceleration(
-        state.x, fluid.safe_support(state), rho_s, p, params.sand_density, cfg, params.gravity
+    images = fluid.wall_images(state, cfg) if images is None else images
+    a_wall = image_pressure_acceleration(
+        state.x,
+        fluid.safe_support(state),
+        rho_s,
+        p,
+        jnp.where(sand, state.mass, 0.0),
+        state.nbr,
+        images,
+        cfg,
+        params.gravity,
     )
     a_wall = jnp.where(sand[:, None], a_wall, 0.0)
     a_p = pt.acceleration + a_wall + jnp.where(sand[:, None], force_other / m_safe[:, None], 0.0)

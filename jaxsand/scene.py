@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import kernels
+from .boundary import face_sets
 from .params import Config, Params, make_params
 from .state import SAND, WATER, State, empty_state
 from .step import stable_dt
@@ -39,13 +40,14 @@ CAPACITY_HEADROOM = 1.25  # default capacity as a multiple of the initial partic
 SIZE_HEADROOM = 1.5  # cell capacities as a multiple of the expected counts
 NEIGHBOR_HEADROOM = 1.3  # neighbor capacity as a multiple of the count at the initial spacing
 CELL_SLACK = 4  # extra particles per search cell beyond SIZE_HEADROOM
+WALL_HEADROOM = 2.0  # wall-image rows as a multiple of those of the initial particles
 
 _SECTIONS = {
     "domain": ("dim", "lower", "upper", "spacing", "capacity", "support"),
-    "time": ("duration", "frame_every", "dt"),
+    "time": ("duration", "frame_every", "dt", "damping"),
     "water": ("density", "viscosity", "artificial_viscosity", "surface_tension", "speed_of_sound"),
-    "sand": ("density", "friction_angle", "cohesion"),
-    "neighbors": ("capacity", "cell_capacity", "skin"),
+    "sand": ("density", "friction_angle", "cohesion", "smooth_yield", "yield_temperature"),
+    "neighbors": ("capacity", "cell_capacity", "skin", "wall_capacity"),
     "output": ("formats", "preview"),
 }
 _SHAPES = {
@@ -208,6 +210,7 @@ def _build(data: dict, default_name: str) -> Scene:
     if frame_every > duration:
         raise tim.fail("frame_every", f"({frame_every:g} s) must be <= duration ({duration:g} s)")
     dt_given = tim.number("dt", None, positive=True)
+    damping = tim.number("damping", 0.0, nonnegative=True)
 
     rho_water = wat.number("density", 1000.0, positive=True)
     viscosity = wat.number("viscosity", 1.0e-3, nonnegative=True)
@@ -216,6 +219,8 @@ def _build(data: dict, default_name: str) -> Scene:
     friction_deg = snd.number("friction_angle", 30.0)
     if not 0.0 < friction_deg < 90.0:
         raise snd.fail("friction_angle", f"must be in (0, 90) degrees, got {friction_deg:g}")
+    smooth_yield = snd.boolean("smooth_yield", False)
+    yield_temperature = snd.number("yield_temperature", None, positive=True)
     params = dict(
         gravity=GRAVITY,
         water_density=rho_water,
@@ -225,9 +230,13 @@ def _build(data: dict, default_name: str) -> Scene:
         sand_density=rho_sand,
         friction_angle=math.radians(friction_deg),
         cohesion=snd.number("cohesion", 0.0, nonnegative=True),
+        damping=damping,
     )
+    if yield_temperature is not None:  # else the default of make_params
+        params["yield_temperature"] = yield_temperature
     neighbor_capacity = nbr.integer("capacity", None, positive=True)
     cell_capacity = nbr.integer("cell_capacity", None, positive=True)
+    wall_capacity = nbr.integer("wall_capacity", None, positive=True)
     skin = nbr.number("skin", 0.3, nonnegative=True) * spacing
     formats = out.raw("formats", list(_FORMATS))
     if not isinstance(formats, list) or any(f not in _FORMATS for f in formats):
@@ -273,8 +282,10 @@ def _build(data: dict, default_name: str) -> Scene:
         lower=tuple(float(a) for a in lower),
         upper=tuple(float(a) for a in upper),
         skin=skin,
+        smooth_yield=smooth_yield,
     )
     cfg = _search_sizes(cfg, neighbor_capacity, cell_capacity)
+    cfg = cfg.replace(wall_capacity=wall_capacity or _wall_rows(cfg, x))
     rho0 = np.where(kind == SAND, rho_sand, rho_water)
     mass = rho0 / lattice_density(spacing, support, dim)
     state = empty_state(capacity, dim, cfg.neighbor_capacity)
@@ -337,6 +348,18 @@ def _domain(dom: _Table):
         raise dom.fail("spacing", f"({spacing:g} m) is larger than the domain {upper - lower}")
     support = dom.number("support", _DEFAULT_SUPPORT[dim], positive=True) * spacing
     return dim, lower, upper, spacing, support
+
+
+def _wall_rows(cfg: Config, x: np.ndarray) -> int:
+    """Default rows of wall images (``boundary.find_images``): WALL_HEADROOM x those of the initial
+    particles x [n, d], at least half the capacity, at most the (2^d − 1) per slot that can never
+    overflow."""
+    lower, upper = np.array(cfg.lower), np.array(cfg.upper)
+    near = np.minimum(x - lower, upper - x) < cfg.support  # [n, d]
+    sets = face_sets(cfg.dim)
+    needed = int(np.sum(np.all(np.where(sets[None], near[:, None, :], True), axis=-1)))
+    full = (2**cfg.dim - 1) * cfg.capacity
+    return min(full, max(math.ceil(WALL_HEADROOM * needed), cfg.capacity // 2))
 
 
 def _search_sizes(cfg: Config, neighbor_capacity: int | None, cell_capacity: int | None):

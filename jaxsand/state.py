@@ -127,4 +127,3 @@ def place(state: State, slots: jnp.ndarray, **fields: jnp.ndarray) -> State:
 def count_alive(state: State) -> jnp.ndarray:
     """[] int32, the number of alive slots."""
     return jnp.sum(state.alive).astype(jnp.int32)
-

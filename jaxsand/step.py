@@ -21,8 +21,9 @@ from .state import SAND, WATER, State
 CFL_NUMBER = 0.4  # dt <= CFL_NUMBER · Δx / (c0 + |v|max); the run-time check allows this
 
 
-def stable_dt(spacing: float, sound_speed: float, max_speed: float, viscosity: float,
-              density: float) -> float:
+def stable_dt(
+    spacing: float, sound_speed: float, max_speed: float, viscosity: float, density: float
+) -> float:
     """Largest stable fixed time step: the CFL limit CFL_NUMBER·Δx/(c0 + v_max) and the viscous
     limit 0.125 Δx² ρ0/μ (Monaghan 1992; Morris et al. 1997)."""
     cfl = CFL_NUMBER * spacing / (sound_speed + max_speed)
@@ -97,11 +98,12 @@ def step(state: State, params: Params, cfg: Config) -> tuple[State, Diagnostics]
     water = state.kind == WATER
     is_sand = state.kind == SAND
 
-    rho = fluid.density_summation(state, params, cfg)
+    images = fluid.wall_images(state, cfg)
+    rho = fluid.density_summation(state, params, cfg, images)
     p = fluid.tait_pressure(rho, fluid.rest_density(state, params), params.sound_speed, cfg.gamma)
     acc = jax.lax.cond(
         jnp.any(water),
-        lambda: fluid.water_acceleration(state, rho, p, params, cfg),
+        lambda: fluid.water_acceleration(state, rho, p, params, cfg, images),
         lambda: jnp.zeros_like(state.x),
     )
     acc = acc + jnp.where(alive[:, None], gravity_vector(params, cfg), 0.0)
@@ -110,7 +112,7 @@ def step(state: State, params: Params, cfg: Config) -> tuple[State, Diagnostics]
 
     def with_sand(s):
         f_other = sand_forces(s, rho, p, params, cfg)
-        upd, sdiag = sand.sand_stage(s, rho, f_other, params, cfg)
+        upd, sdiag = sand.sand_stage(s, rho, f_other, params, cfg, images=images)
         return upd.x, upd.v, sdiag
 
     x_s, v_s, sdiag = jax.lax.cond(jnp.any(is_sand), with_sand, _no_sand, state)
@@ -131,6 +133,7 @@ def step(state: State, params: Params, cfg: Config) -> tuple[State, Diagnostics]
         | jnp.where(need_m > cfg.cell_capacity, errors.CELL_OVERFLOW, 0)
         | jnp.where(finite, 0, errors.NOT_FINITE)
         | jnp.where(unstable, errors.UNSTABLE_DT, 0)
+        | jnp.where(images.needed > cfg.image_rows, errors.IMAGE_OVERFLOW, 0)
     ).astype(jnp.int32)
     diag = Diagnostics(
         flags=flags,
@@ -146,6 +149,7 @@ def step(state: State, params: Params, cfg: Config) -> tuple[State, Diagnostics]
         n_rigid=sdiag.n_rigid,
         n_clusters=sdiag.n_clusters,
         cluster_rounds=sdiag.cluster_rounds,
+        wall_images=images.needed,
     )
     return state, diag
 
@@ -153,9 +157,12 @@ def step(state: State, params: Params, cfg: Config) -> tuple[State, Diagnostics]
 def initialize(state: State, params: Params, cfg: Config) -> tuple[State, Diagnostics]:
     """Build the first neighbor list and densities of a fresh state (no time advance)."""
     state, need_k, need_m, _ = refresh_neighbors(state, cfg, force=True)
-    rho = fluid.density_summation(state, params, cfg)
-    flags = jnp.where(need_k > cfg.neighbor_capacity, errors.NEIGHBOR_OVERFLOW, 0) | jnp.where(
-        need_m > cfg.cell_capacity, errors.CELL_OVERFLOW, 0
+    images = fluid.wall_images(state, cfg)
+    rho = fluid.density_summation(state, params, cfg, images)
+    flags = (
+        jnp.where(need_k > cfg.neighbor_capacity, errors.NEIGHBOR_OVERFLOW, 0)
+        | jnp.where(need_m > cfg.cell_capacity, errors.CELL_OVERFLOW, 0)
+        | jnp.where(images.needed > cfg.image_rows, errors.IMAGE_OVERFLOW, 0)
     )
     zero = jnp.float32(0.0)
     diag = Diagnostics(
@@ -170,6 +177,7 @@ def initialize(state: State, params: Params, cfg: Config) -> tuple[State, Diagno
         n_rigid=jnp.int32(0),
         n_clusters=jnp.int32(0),
         cluster_rounds=jnp.int32(0),
+        wall_images=images.needed,
     )
     return state._replace(rho=rho), diag
 

@@ -8,6 +8,7 @@ import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -50,7 +51,12 @@ def test_run_writes_frames_vtk_summary_and_preview(tiny_toml, tmp_path):
         "max_compression",
         "rebuilds",
         "kinetic_energy",
+        "sand",
     } <= set(summary["diagnostics"])
+    sand = summary["diagnostics"]["sand"]
+    assert set(sand) == {"n_rigid", "n_clusters", "max_n_clusters", "cluster_rounds"}
+    assert 0 <= sand["n_clusters"] <= sand["max_n_clusters"] and 0 <= sand["n_rigid"] <= 30
+    assert sand["n_clusters"] <= sand["n_rigid"] and sand["cluster_rounds"] >= 0
     assert summary["scene"] == "tiny" and summary["error"] is None
     assert summary["particles"] == {"water": 100, "sand": 30, "total": 130}
     assert summary["frames"] == 4 and summary["ms_per_step"] > 0
@@ -76,6 +82,38 @@ def test_run_writes_frames_vtk_summary_and_preview(tiny_toml, tmp_path):
     pvd = ET.parse(out / "vtk" / "frames.pvd").getroot()
     assert len(pvd.findall("Collection/DataSet")) == 4
     assert (out / "preview.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_summary_reports_rigid_sand_clusters(tmp_path):
+    """Two separate blocks of cohesive sand at rest on the floor: two rigid clusters."""
+    block = {"material": "sand", "shape": "box"}
+    scene = load_scene(
+        {
+            "name": "two_blocks",
+            "domain": {"dim": 2, "lower": [0.0, 0.0], "upper": [0.4, 0.2], "spacing": 0.02},
+            "time": {"duration": 0.04, "frame_every": 0.02},
+            "sand": {"cohesion": 2000.0},
+            "body": [
+                {**block, "lower": [0.0, 0.0], "upper": [0.12, 0.1]},
+                {**block, "lower": [0.28, 0.0], "upper": [0.4, 0.1]},
+            ],
+            "output": {"formats": ["npz"], "preview": False},
+        }
+    )
+    driver.simulate(scene, tmp_path / "out", progress=False)
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["particles"]["sand"] == 60 and summary["error"] is None
+    sand = summary["diagnostics"]["sand"]
+    assert sand["n_rigid"] == 60
+    assert sand["n_clusters"] == sand["max_n_clusters"] == 2
+    assert sand["cluster_rounds"] >= 1
+
+
+def test_summary_has_no_sand_diagnostics_without_sand(tiny_dict):
+    tiny_dict["body"] = tiny_dict["body"][:1]  # the water column only
+    scene = load_scene(tiny_dict)
+    zero = errors.Diagnostics(*[jnp.int32(0)] * len(errors.Diagnostics._fields))
+    assert driver._diagnostics(zero, scene, 0)["sand"] is None
 
 
 def test_bad_scene_exits_1_with_the_message(tiny_toml, tmp_path):

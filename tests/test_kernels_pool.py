@@ -23,18 +23,6 @@ def test_kernel_normalised_and_gradient_points_inward(dim):
     np.testing.assert_allclose(f * r[1:-1], np.asarray(dw), rtol=1e-3, atol=1e-5)
 
 
-@pytest.mark.parametrize("dim", [2, 3])
-def test_wall_table_is_half_the_kernel_at_the_wall(dim):
-    q, phi, g0, g1, vn, vt = kernels.wall_tables(dim, 0.02)
-    i0 = np.searchsorted(q, 0.0)
-    assert phi[i0] == pytest.approx(0.5, abs=2e-3)  # thin layers = a continuum: half the kernel
-    assert phi[-1] == pytest.approx(0.0, abs=1e-6)
-    assert np.all(np.diff(phi) <= 1e-12)
-    # the pressure table is the derivative of the density share
-    np.testing.assert_allclose(g0[1:-1], -np.gradient(phi, q)[1:-1], rtol=2e-2, atol=2e-3)
-    assert np.all(g1 >= 0) and np.all(vn >= 0) and np.all(vt >= 0)
-
-
 def test_allocate_never_writes_out_of_bounds_and_flags_exhaustion():
     s = empty_state(8, 2, 4)
     s = s._replace(kind=s.kind.at[:6].set(WATER))

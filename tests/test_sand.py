@@ -243,14 +243,16 @@ def test_yield_surface_is_the_frictional_stress_surface():
             p = rng.uniform(100.0, 3000.0)
             d = sym(rng, dim)
             sig_f = np.asarray(
-                sand.frictional_stress(jnp.asarray(d), jnp.asarray(p + c / np.sin(phi)),
-                                       jnp.asarray(phi), dim),
+                sand.frictional_stress(
+                    jnp.asarray(d), jnp.asarray(p + c / np.sin(phi)), jnp.asarray(phi), dim
+                ),
                 np.float64,
             )
             for scale, rigid in ((0.999, True), (1.001, False)):
                 trial = scale * sig_f - p * np.eye(dim)
-                m = float(sand.mohr_coulomb_margin(jnp.asarray(trial), jnp.asarray(phi),
-                                                   jnp.asarray(c)))
+                m = float(
+                    sand.mohr_coulomb_margin(jnp.asarray(trial), jnp.asarray(phi), jnp.asarray(c))
+                )
                 assert (m > 0) == rigid, (dim, scale, m)
 
 
@@ -734,11 +736,16 @@ def test_sand_water_interface_conserves_momentum_through_the_step():
     x = np.concatenate([xs, xw])
     kind = np.array([SAND] * len(xs) + [WATER] * len(xw))
     v = np.zeros_like(x)
-    v[len(xs):, 0] = 1.5  # the water moves into the sand
+    v[len(xs) :, 0] = 1.5  # the water moves into the sand
     mass = np.where(kind == SAND, 1600.0, 1000.0) * dx**2
     s = make_state(x, cfg, kind=kind, v=v, mass=mass)
-    p = make_params(gravity=0.0, sound_speed=20.0, friction_angle=np.deg2rad(30.0),
-                    artificial_viscosity=0.1, viscosity=0.01)
+    p = make_params(
+        gravity=0.0,
+        sound_speed=20.0,
+        friction_angle=np.deg2rad(30.0),
+        artificial_viscosity=0.1,
+        viscosity=0.01,
+    )
     s, _ = st.initialize_jit(s, p, cfg)
     s1, diag = st.advance_jit(s, p, cfg, 300)
     assert int(diag.flags) == 0

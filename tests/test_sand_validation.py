@@ -45,8 +45,7 @@ RHO_SAND = 1600.0
 # ---------------------------------------------------------------------------------------------
 
 
-def sand_scene(upper, spacing, boxes, friction_angle=30.0, cohesion=0.0, sound_speed=None,
-               dim=2):
+def sand_scene(upper, spacing, boxes, friction_angle=30.0, cohesion=0.0, sound_speed=None, dim=2):
     """A Scene of sand boxes [(lower, upper), ...] in the box [0, upper] (gravity along −y)."""
     data = {
         "domain": {"dim": dim, "lower": [0.0] * dim, "upper": list(upper), "spacing": spacing},
@@ -62,8 +61,9 @@ def sand_scene(upper, spacing, boxes, friction_angle=30.0, cohesion=0.0, sound_s
     return load_scene(data)
 
 
-def advance(state: State, params: Params, cfg, duration: float, chunk: float = 0.1,
-            callback=None) -> State:
+def advance(
+    state: State, params: Params, cfg, duration: float, chunk: float = 0.1, callback=None
+) -> State:
     """Run ``duration`` seconds in jitted chunks, checking the diagnostics flags after each."""
     n_total = max(1, round(duration / cfg.dt))
     n_chunk = max(1, min(n_total, round(chunk / cfg.dt)))
@@ -152,14 +152,19 @@ COLLAPSE_L0 = 0.2  # column length [m]
 
 
 @functools.cache
-def column_collapse(aspect: float, friction_angle: float, n_across: int = 20,
-                    duration: float = 1.0):
+def column_collapse(
+    aspect: float, friction_angle: float, n_across: int = 20, duration: float = 1.0
+):
     """Collapse of a column of length L0 and height a·L0 against the back wall x = 0 on the floor
     (rough: Coulomb friction μ = tan φ). Returns ((L∞ − L0)/L0, H∞/H0, final positions)."""
     l0, h0 = COLLAPSE_L0, aspect * COLLAPSE_L0
     dx = l0 / n_across
-    scene = sand_scene((l0 * (2.0 + 2.0 * aspect), 1.25 * h0), dx, [((0.0, 0.0), (l0, h0))],
-                       friction_angle=friction_angle)
+    scene = sand_scene(
+        (l0 * (2.0 + 2.0 * aspect), 1.25 * h0),
+        dx,
+        [((0.0, 0.0), (l0, h0))],
+        friction_angle=friction_angle,
+    )
     state, params = start(scene)
     state = advance(state, params, scene.cfg, duration)
     x = sand_positions(state)
@@ -189,8 +194,14 @@ def test_runout_decreases_with_friction_angle():
 
 
 @functools.cache
-def poured_heap(friction_angle: float, cohesion: float = 0.0, spacing: float = 0.005,
-                n_batches: int = 20, batch=(6, 4), settle: float = 0.15):
+def poured_heap(
+    friction_angle: float,
+    cohesion: float = 0.0,
+    spacing: float = 0.005,
+    n_batches: int = 20,
+    batch=(6, 4),
+    settle: float = 0.15,
+):
     """A heap built slowly: ``n_batches`` small blocks of sand (batch = particles across, up) are
     set down at rest, one spacing above the crest, one every ``settle`` seconds, on the floor of
     a wide box; each runs down the flanks as a small avalanche. Returns (β_left, β_right) in
@@ -198,17 +209,28 @@ def poured_heap(friction_angle: float, cohesion: float = 0.0, spacing: float = 0
     bw, bh = batch
     width = 0.6
     axis = 0.5 * width
-    boxes = [((axis - 0.5 * bw * spacing, k * bh * spacing),
-              (axis + 0.5 * bw * spacing, (k + 1) * bh * spacing)) for k in range(n_batches)]
+    boxes = [
+        (
+            (axis - 0.5 * bw * spacing, k * bh * spacing),
+            (axis + 0.5 * bw * spacing, (k + 1) * bh * spacing),
+        )
+        for k in range(n_batches)
+    ]
     # the loader samples every batch (masses, supports); all but the first wait in the free pool
-    scene = sand_scene((width, n_batches * bh * spacing + 2 * spacing), spacing, boxes,
-                       friction_angle=friction_angle, cohesion=cohesion, sound_speed=10.0)
+    scene = sand_scene(
+        (width, n_batches * bh * spacing + 2 * spacing),
+        spacing,
+        boxes,
+        friction_angle=friction_angle,
+        cohesion=cohesion,
+        sound_speed=10.0,
+    )
     cfg = scene.cfg
     full = scene.state
     x_full = np.asarray(full.x)
     per = int(np.sum(np.asarray(full.kind) == SAND)) // n_batches
     waiting = np.zeros(cfg.capacity, bool)
-    waiting[per: per * n_batches] = True
+    waiting[per : per * n_batches] = True
     state, params = start(scene._replace(state=release(full, jnp.asarray(waiting))))
     for k in range(1, n_batches):
         state = advance(state, params, cfg, settle, chunk=settle)
@@ -234,18 +256,24 @@ def poured_heap(friction_angle: float, cohesion: float = 0.0, spacing: float = 0
 # run only with JAXSAND_SLOW=1; docs/validation/make_sand_plots.py (repose) runs the same cases
 # and draws docs/validation/sand_repose.png. Measured (13-layer heaps, spacing 5 mm): β = 30.2°,
 # 30.1°, 41.8° for φ = 25°, 30°, 35°, and 30.9° with c = 100 Pa at φ = 30°.
-slow = pytest.mark.skipif(not os.environ.get("JAXSAND_SLOW"),
-                          reason="poured heaps take ~1 min each; set JAXSAND_SLOW=1")
-REPOSE_FAILS = "measured 30.2° (φ = 25°) and 41.8° (φ = 35°): rigid clusters hold any slope " \
+slow = pytest.mark.skipif(
+    not os.environ.get("JAXSAND_SLOW"), reason="poured heaps take ~1 min each; set JAXSAND_SLOW=1"
+)
+REPOSE_FAILS = (
+    "measured 30.2° (φ = 25°) and 41.8° (φ = 35°): rigid clusters hold any slope "
     "they arrest at; see docs/validation/sand.md"
+)
 
 
 @slow
-@pytest.mark.parametrize("phi", [
-    pytest.param(25.0, marks=pytest.mark.xfail(reason=REPOSE_FAILS, strict=True)),
-    30.0,
-    pytest.param(35.0, marks=pytest.mark.xfail(reason=REPOSE_FAILS, strict=True)),
-])
+@pytest.mark.parametrize(
+    "phi",
+    [
+        pytest.param(25.0, marks=pytest.mark.xfail(reason=REPOSE_FAILS, strict=True)),
+        30.0,
+        pytest.param(35.0, marks=pytest.mark.xfail(reason=REPOSE_FAILS, strict=True)),
+    ],
+)
 def test_angle_of_repose(phi):
     """|β − φ| <= 3° on the middle 60 % of the flanks (mean of the two) of a poured heap."""
     (left, right), _ = poured_heap(phi)
@@ -282,8 +310,13 @@ CUT_HC_LAYERS = 20  # H_c in particle layers
 
 
 @functools.cache
-def vertical_cut(friction_angle: float, fraction: float, duration: float,
-                 hc_layers: int = CUT_HC_LAYERS, spacing: float = CUT_SPACING):
+def vertical_cut(
+    friction_angle: float,
+    fraction: float,
+    duration: float,
+    hc_layers: int = CUT_HC_LAYERS,
+    spacing: float = CUT_SPACING,
+):
     """A block of cohesive sand against the left wall with a free vertical face on the right, of
     height fraction · H_c (H_c = hc_layers spacings). Returns (largest displacement of a face
     particle, of any particle, drop of the top edge: all in spacings; initial and final
@@ -293,8 +326,13 @@ def vertical_cut(friction_angle: float, fraction: float, duration: float,
     c = critical_height_cohesion(friction_angle, h_c)
     height = round(fraction * hc_layers) * dx
     width = round(0.8 * height / dx) * dx + 4 * dx  # wider than the Culmann wedge
-    scene = sand_scene((width + 1.5 * height + 0.05, 1.2 * height), dx,
-                       [((0.0, 0.0), (width, height))], friction_angle=friction_angle, cohesion=c)
+    scene = sand_scene(
+        (width + 1.5 * height + 0.05, 1.2 * height),
+        dx,
+        [((0.0, 0.0), (width, height))],
+        friction_angle=friction_angle,
+        cohesion=c,
+    )
     x0 = np.asarray(scene.state.x, np.float64)[np.asarray(scene.state.kind) == SAND]
     face = x0[:, 0] > width - dx
     state, params = start(scene)
@@ -333,10 +371,12 @@ def test_thrown_spinning_cohesive_block_stays_rigid(x64):
     dx, duration = 0.05, 0.3
     tol = 1e-9 if x64 else 1e-4
     with jax.enable_x64(x64):
-        scene = sand_scene((3.0, 3.0), dx, [((1.0, 1.5), (1.3, 1.7))], cohesion=1.0e5,
-                           sound_speed=20.0)
-        scene = scene._replace(state=_to64(scene.state), params=_to64(scene.params)) if x64 \
-            else scene
+        scene = sand_scene(
+            (3.0, 3.0), dx, [((1.0, 1.5), (1.3, 1.7))], cohesion=1.0e5, sound_speed=20.0
+        )
+        scene = (
+            scene._replace(state=_to64(scene.state), params=_to64(scene.params)) if x64 else scene
+        )
         state, params = start(scene)
         sand = np.asarray(state.kind) == SAND
         x0 = np.asarray(state.x, np.float64)[sand]
@@ -344,8 +384,9 @@ def test_thrown_spinning_cohesive_block_stays_rigid(x64):
         com = (m[:, None] * x0).sum(0) / m.sum()
         v_com, omega = np.array([0.8, 1.5]), 3.0
         v0 = v_com + omega * np.stack([-(x0[:, 1] - com[1]), x0[:, 0] - com[0]], -1)
-        state = state._replace(v=state.v.at[np.flatnonzero(sand)].set(
-            jnp.asarray(v0, state.v.dtype)))
+        state = state._replace(
+            v=state.v.at[np.flatnonzero(sand)].set(jnp.asarray(v0, state.v.dtype))
+        )
         cfg = scene.cfg
         step = jax.jit(lambda s: st.step(s, params, cfg))
         n = round(duration / cfg.dt)
@@ -395,8 +436,14 @@ def test_sand_bed_stays_at_rest():
     state = advance(state, params, scene.cfg, 0.2)
     x_settled = sand_positions(state)
     rigid = []
-    state = advance(state, params, scene.cfg, 2.0, chunk=0.25,
-                    callback=lambda t, s, d: rigid.append(int(d.n_rigid)))
+    state = advance(
+        state,
+        params,
+        scene.cfg,
+        2.0,
+        chunk=0.25,
+        callback=lambda t, s, d: rigid.append(int(d.n_rigid)),
+    )
     x = sand_positions(state)
     assert np.linalg.norm(x - x_settled, axis=1).max() <= 0.1 * dx
     # the settling itself is the compression under the weight: small
@@ -430,8 +477,16 @@ def test_gradients_of_runout_and_profile_match_finite_differences():
         m = jnp.where(sand, state.mass, 0.0)
         bins = jnp.arange(0.0, 0.3, dx) + 0.5 * dx
         x_init = state.x
-        target = jnp.sum(m[:, None] / RHO_SAND * jnp.exp(-0.5 * ((bins - x_init[:, :1]) / dx) ** 2)
-                         / (np.sqrt(2 * np.pi) * dx), axis=0) * 0.8
+        target = (
+            jnp.sum(
+                m[:, None]
+                / RHO_SAND
+                * jnp.exp(-0.5 * ((bins - x_init[:, :1]) / dx) ** 2)
+                / (np.sqrt(2 * np.pi) * dx),
+                axis=0,
+            )
+            * 0.8
+        )
         n_steps = 450
 
         def observables(phi, coh):
@@ -441,8 +496,13 @@ def test_gradients_of_runout_and_profile_match_finite_differences():
             tau = 0.5 * dx  # a smooth maximum: the runout
             front = tau * jax.scipy.special.logsumexp(jnp.where(sand, x / tau, -jnp.inf))
             # deposit profile: area per unit width, Σ V_i K(x − x_i), against a target profile
-            depth = jnp.sum(m[:, None] / RHO_SAND * jnp.exp(-0.5 * ((bins - s.x[:, :1]) / dx) ** 2)
-                            / (np.sqrt(2 * np.pi) * dx), axis=0)
+            depth = jnp.sum(
+                m[:, None]
+                / RHO_SAND
+                * jnp.exp(-0.5 * ((bins - s.x[:, :1]) / dx) ** 2)
+                / (np.sqrt(2 * np.pi) * dx),
+                axis=0,
+            )
             loss = jnp.sum((depth - target) ** 2) / jnp.sum(target**2)
             return jnp.stack([front, loss]), diag.n_rigid
 

@@ -11,6 +11,7 @@ import pytest
 
 import jaxsand
 from jaxsand import scene as scene_mod
+from jaxsand.params import make_params
 from jaxsand.scene import DEFAULT_SCENE, SceneError, load_scene
 from jaxsand.step import initialize_jit, stable_dt
 
@@ -87,6 +88,23 @@ MALFORMED = [
     ),
     ("preview type", _set("output", {"preview": "yes"}), "[output] preview must be true or false"),
     ("neighbor capacity", _set("neighbors", {"capacity": 0}), "[neighbors] capacity must be > 0"),
+    ("negative damping", _set("time.damping", -1.0), "[time] damping must be >= 0, got -1.0"),
+    ("damping type", _set("time.damping", "0.1"), "[time] damping must be a number, got '0.1'"),
+    (
+        "smooth_yield type",
+        _set("sand", {"smooth_yield": 1}),
+        "[sand] smooth_yield must be true or false, got 1",
+    ),
+    (
+        "zero yield_temperature",
+        _set("sand", {"yield_temperature": 0.0}),
+        "[sand] yield_temperature must be > 0, got 0.0",
+    ),
+    (
+        "yield_temperature type",
+        _set("sand", {"yield_temperature": True}),
+        "[sand] yield_temperature must be a number, got True",
+    ),
 ]
 
 
@@ -276,6 +294,21 @@ def test_given_values_are_used(tiny_dict):
     assert float(s.params.friction_angle) == pytest.approx(math.radians(35.0))
     v = np.asarray(s.state.v)[np.asarray(s.state.kind) == 1]
     np.testing.assert_allclose(v, [[1.0, 0.0]] * len(v))
+
+
+def test_damping_and_yield_keys_reach_params_and_config(tiny_dict):
+    s = load_scene(tiny_dict)
+    default = make_params()
+    assert float(s.params.damping) == 0.0 and s.cfg.smooth_yield is False
+    assert float(s.params.yield_temperature) == float(default.yield_temperature)
+    tiny_dict["time"]["damping"] = 40.0
+    tiny_dict["sand"] = {"smooth_yield": True, "yield_temperature": 250.0}
+    s = load_scene(tiny_dict)
+    assert float(s.params.damping) == 40.0
+    assert s.cfg.smooth_yield is True
+    assert float(s.params.yield_temperature) == 250.0
+    tiny_dict["time"]["damping"] = 0  # an integer is a number too
+    assert float(load_scene(tiny_dict).params.damping) == 0.0
 
 
 def test_lattice_density_is_the_kernel_sum():

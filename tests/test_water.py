@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsand import kernels
+from jaxsand import boundary, fluid, kernels
 from jaxsand import step as st
 from jaxsand.params import Config, make_params
 from jaxsand.state import WATER, empty_state
@@ -133,7 +133,6 @@ def test_gradient_of_kinetic_energy_wrt_viscosity_matches_finite_differences():
 
 
 def test_uniform_support_path_equals_the_shooting_gathering_average():
-    from jaxsand import fluid
 
     s0, cfg = collapse_case()
     params = make_params()
@@ -150,9 +149,10 @@ def test_uniform_support_path_equals_the_shooting_gathering_average():
     h = s.h * (1.0 + 0.2 * jnp.sin(jnp.arange(s.h.shape[0])))
     s2 = s._replace(h=jnp.where(s.alive, h, 0.0), v=s.v + 0.1)
     a = fluid.water_acceleration(s2, rho_u, p, params, general)
-    walls = fluid.wall_pressure_acceleration(
-        s2.x, fluid.safe_support(s2), rho_u, p, params.water_density, general, params.gravity
-    ) + fluid.wall_viscous_acceleration(
+    images = fluid.wall_images(s2, general)
+    walls = boundary.image_pressure_acceleration(
+        s2.x, fluid.safe_support(s2), rho_u, p, s2.mass, s2.nbr, images, general, params.gravity
+    ) + boundary.wall_viscous_acceleration(
         s2.x,
         s2.v,
         fluid.safe_support(s2),

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsand import load_scene
+from jaxsand import fluid, kernels, load_scene
 from jaxsand import step as st
 from jaxsand.fluid import tait_pressure
 
@@ -73,7 +73,9 @@ def test_dam_break_front_advances_and_stays_nearly_incompressible():
 
 @functools.cache
 def settled_tank():
-    """A 2D tank 0.3 m wide filled to H = 0.3 m, settled with damping, then run free for 0.5 s."""
+    """A 2D tank 0.3 m wide filled to H = 0.3 m, settled for 1.5 s under a light damping (the
+    square lattice the column starts from is not its resting state: it rearranges, and the damping
+    takes out the energy that releases), then run free for 1 s."""
     depth, width, dx = 0.3, 0.3, 0.01
     scene = load_scene(
         {
@@ -89,50 +91,111 @@ def settled_tank():
     )
     cfg, params = scene.cfg, scene.params
     s, _ = st.initialize_jit(scene.state, params, cfg)
-    settle = params._replace(damping=jnp.float32(40.0))
+    settle = params._replace(damping=jnp.float32(5.0))
     n = scene.steps_per_frame
-    for _ in range(16):  # 0.8 s of damped settling
+    for _ in range(30):  # 1.5 s of damped settling
         s, diag = st.advance_jit(s, settle, cfg, n)
     energies = []
-    for _ in range(10):  # 0.5 s without damping (same compiled function: only Params change)
+    for _ in range(20):  # 1 s without damping (same compiled function: only Params change)
         s, diag = st.advance_jit(s, params, cfg, n)
         assert int(diag.flags) == 0
         energies.append(float(diag.kinetic_energy))
     return s, params, cfg, depth, dx, np.array(energies)
 
 
+def _kernel_average(s, cfg, field: np.ndarray) -> np.ndarray:
+    """What a pressure probe reads at each particle: the kernel (Shepard) interpolation
+    Σ_j V_j f_j W_ij / Σ_j V_j W_ij over the particle and its neighbors (V = m/ρ)."""
+    nbr = np.asarray(s.nbr)
+    x = np.vstack([np.asarray(s.x), np.full((1, cfg.dim), 1e6)])
+    vol = np.append(np.asarray(s.mass) / np.asarray(s.rho), 0.0)
+    f = np.append(field, 0.0)
+    idx = np.hstack([np.arange(nbr.shape[0])[:, None], nbr])
+    r = np.linalg.norm(x[idx] - x[:-1, None, :], axis=-1)
+    w = vol[idx] * np.asarray(kernels.w(jnp.asarray(r), cfg.support, cfg.dim))
+    den = np.sum(w, axis=1)
+    return np.sum(w * f[idx], axis=1) / np.where(den > 0, den, 1.0)
+
+
 def test_hydrostatic_pressure_profile():
     s, params, cfg, depth, dx, _ = settled_tank()
     alive = np.asarray(s.alive)
-    x = np.asarray(s.x)[alive]
-    rho = np.asarray(s.rho)[alive]
     rho0 = float(params.water_density)
-    p = np.asarray(
-        tait_pressure(jnp.asarray(rho), params.water_density, params.sound_speed, cfg.gamma)
-    )
+    p_all = np.asarray(tait_pressure(s.rho, params.water_density, params.sound_speed, cfg.gamma))
+    probe = _kernel_average(s, cfg, p_all)[alive]
+    x, rho, p = np.asarray(s.x)[alive], np.asarray(s.rho)[alive], p_all[alive]
     depth = float(np.asarray(s.mass).sum()) / (rho0 * 0.3)  # the fill height, from the mass
     p_bottom = rho0 * 9.81 * depth
-    # rows of one spacing, two spacings from the side walls, from eight spacings above the floor
-    # (the first layers against a wall carry a layering error, see boundary.py) to the surface
+    ref = rho0 * 9.81 * (depth - x[:, 1])
+    # more than two spacings from the walls and from the free surface
     inner = (x[:, 0] > 2 * dx) & (x[:, 0] < 0.3 - 2 * dx)
+    far = inner & (x[:, 1] > 2 * dx) & (x[:, 1] < depth - 2 * dx)
+    # the pressure field p(y) = ρ0 g (H − y) within 3 % of the bottom pressure ρ0 g H, read as a
+    # probe reads it; single particles scatter about it by up to 10 % (WCSPH's pressure noise:
+    # δp = c0² δρ, and c0² = 200 g H here)
+    err_probe = np.abs(probe - ref)[far] / p_bottom
+    err_particle = np.abs(p - ref)[far] / p_bottom
+    assert err_probe.max() < 0.03, err_probe.max()
+    assert err_particle.max() < 0.10, err_particle.max()
+    # row means, from the first layer at the floor to the surface, and the slope −ρ0 g
     ys, ps, refs = [], [], []
-    for y0 in np.arange(8 * dx, depth - 2 * dx, dx):
+    for y0 in np.arange(0.0, depth - 2 * dx, dx):
         m = inner & (x[:, 1] >= y0) & (x[:, 1] < y0 + dx)
         ys.append(x[m, 1].mean())
         ps.append(p[m].mean())
-        refs.append(rho0 * 9.81 * (depth - x[m, 1]).mean())
+        refs.append(ref[m].mean())
     ps, refs = np.array(ps), np.array(refs)
-    # the profile p(y) = ρ0 g (H − y), within 3 % of the bottom pressure ρ0 g H
-    assert np.max(np.abs(ps - refs)) < 0.03 * p_bottom, np.round((ps - refs) / p_bottom, 4)
-    # and its slope −ρ0 g within 3 %
+    assert np.max(np.abs(ps - refs)) < 0.04 * p_bottom, np.round((ps - refs) / p_bottom, 4)
+    assert abs(ys[0] / dx - 0.5) < 0.1  # the first layer rests half a spacing above the floor
     slope = np.polyfit(ys, ps, 1)[0]
     assert slope == pytest.approx(-rho0 * 9.81, rel=0.03)
     # density error away from the walls and the free surface (whose kernel is cut)
-    far = inner & (x[:, 1] > 2 * dx) & (x[:, 1] < depth - 2 * dx)
     assert np.max(np.abs(rho[far] / rho0 - 1.0)) < 0.01
 
 
 def test_hydrostatic_kinetic_energy_decays():
     *_, energies = settled_tank()
     assert energies[-3:].mean() < energies[:3].mean()
-    assert energies.max() < 1e-2  # J: a resting tank of 27 kg stays at rest (v_rms < 3 cm/s)
+    assert energies.max() < 1e-3  # J: a resting tank of 27 kg stays at rest (v_rms < 9 mm/s)
+
+
+def test_walls_conserve_energy():
+    """Without viscosity the walls' images exchange energy but create none: kinetic + Tait +
+    potential energy of a stirred tank stays constant."""
+    scene = load_scene(
+        {
+            "name": "energy",
+            "domain": {"dim": 2, "lower": [0.0, 0.0], "upper": [0.3, 0.3], "spacing": 0.01},
+            "time": {"duration": 0.5, "frame_every": 0.05},
+            "water": {"artificial_viscosity": 0.0, "viscosity": 0.0},
+            "body": [
+                {"material": "water", "shape": "box", "lower": [0.0, 0.0], "upper": [0.3, 0.2]}
+            ],
+            "output": {"formats": [], "preview": False},
+        }
+    )
+    cfg, params = scene.cfg, scene.params
+    rho0, c0, gamma, g = 1000.0, float(params.sound_speed), cfg.gamma, float(params.gravity)
+    b = rho0 * c0**2 / gamma
+
+    def energy(s):
+        a = np.asarray(s.alive)
+        m = np.asarray(s.mass, np.float64)[a]
+        rho = np.maximum(np.asarray(fluid.density_summation(s, params, cfg), np.float64)[a], rho0)
+        tait = b * ((rho / rho0) ** (gamma - 1) / (rho0 * (gamma - 1)) + 1 / rho)
+        tait -= b * (1 / (rho0 * (gamma - 1)) + 1 / rho0)  # e(ρ) = ∫ p/ρ² dρ, zero at ρ0
+        v = np.asarray(s.v, np.float64)[a]
+        kinetic = 0.5 * np.sum(m * np.sum(v * v, axis=1))
+        return kinetic, np.sum(m * tait) + np.sum(m * g * np.asarray(s.x, np.float64)[a, 1])
+
+    s, _ = st.initialize_jit(scene.state, params, cfg)
+    stir = 0.05 * np.random.default_rng(0).standard_normal(s.v.shape)  # m/s
+    s = s._replace(v=jnp.where(s.alive[:, None], jnp.asarray(stir, jnp.float32), 0.0))
+    kinetic0, rest = energy(s)
+    e0, drift = kinetic0 + rest, 0.0
+    for _ in range(scene.n_frames):
+        s, diag = st.advance_jit(s, params, cfg, scene.steps_per_frame)
+        assert int(diag.flags) == 0
+        kinetic, rest = energy(s)
+        drift = max(drift, abs(kinetic + rest - e0))
+    assert drift < 0.03 * kinetic0, (drift, kinetic0)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import jax.numpy as jnp
 import matplotlib
 
 matplotlib.use("Agg")
@@ -21,7 +20,12 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-from test_water_validation import VALIDATION, dam_break_front, settled_tank  # noqa: E402
+from test_water_validation import (  # noqa: E402
+    VALIDATION,
+    _kernel_average,
+    dam_break_front,
+    settled_tank,
+)
 
 from jaxsand.fluid import tait_pressure  # noqa: E402
 
@@ -80,25 +84,38 @@ def dam_break() -> None:
 def hydrostatic() -> None:
     s, params, cfg, _, dx, energies = settled_tank()
     alive = np.asarray(s.alive)
-    x = np.asarray(s.x)[alive]
-    rho = np.asarray(s.rho)[alive]
-    p = np.asarray(
-        tait_pressure(jnp.asarray(rho), params.water_density, params.sound_speed, cfg.gamma)
-    )
+    p_all = np.asarray(tait_pressure(s.rho, params.water_density, params.sound_speed, cfg.gamma))
+    probe = _kernel_average(s, cfg, p_all)[alive]
+    x, p = np.asarray(s.x)[alive], p_all[alive]
     rho0 = float(params.water_density)
     depth = float(np.asarray(s.mass).sum()) / (rho0 * 0.3)
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(8, 4))
+    ref = rho0 * 9.81 * (depth - x[:, 1])
+    p_bottom = rho0 * 9.81 * depth
+    far = (x[:, 0] > 2 * dx) & (x[:, 0] < 0.3 - 2 * dx) & (x[:, 1] > 2 * dx)
+    far &= x[:, 1] < depth - 2 * dx
+    fig, (a1, a2, a3) = plt.subplots(1, 3, figsize=(12, 4))
     a1.plot(p / 1e3, x[:, 1], ".", ms=2, alpha=0.4, label="particles")
+    a1.plot(probe / 1e3, x[:, 1], ".", ms=2, alpha=0.4, label="probe (kernel average)")
     yy = np.linspace(0, depth, 50)
     a1.plot(rho0 * 9.81 * (depth - yy) / 1e3, yy, "k-", label="ρ0 g (H − y)")
-    a1.axhline(8 * dx, color="0.6", lw=0.8, ls=":", label="8 spacings above the floor")
     a1.set(xlabel="p [kPa]", ylabel="y [m]", title="settled tank, H = 0.3 m")
     a1.legend(fontsize=7)
-    a2.semilogy(np.arange(1, len(energies) + 1) * 0.05, energies, "o-")
-    a2.set(xlabel="t after damping off [s]", ylabel="kinetic energy [J]", title="at rest")
+    sc = a2.scatter(
+        x[:, 0], x[:, 1], c=(probe - ref) / p_bottom, s=6, cmap="coolwarm", vmin=-0.03, vmax=0.03
+    )
+    fig.colorbar(sc, ax=a2, label="(p_probe − ρ0 g (H − y)) / ρ0 g H")
+    a2.set(aspect="equal", xlabel="x [m]", title="probe pressure error")
+    a3.semilogy(np.arange(1, len(energies) + 1) * 0.05, energies, "o-")
+    a3.set(xlabel="t after damping off [s]", ylabel="kinetic energy [J]", title="at rest")
     fig.tight_layout()
     fig.savefig(HERE / "hydrostatic.png", dpi=120)
-    print(f"hydrostatic: kinetic energy {energies[0]:.2e} J -> {energies[-1]:.2e} J over 0.5 s")
+    print(
+        f"hydrostatic: probe error max {100 * np.max(np.abs(probe - ref)[far]) / p_bottom:.2f} %, "
+        f"particle error max {100 * np.max(np.abs(p - ref)[far]) / p_bottom:.2f} % of ρ0 g H "
+        f"(more than 2 spacings from walls and surface); first layer at "
+        f"{np.mean(x[x[:, 1] < dx, 1]) / dx:.3f} Δx; kinetic energy {energies[0]:.2e} J -> "
+        f"{energies[-1]:.2e} J over {0.05 * len(energies):.1f} s"
+    )
 
 
 if __name__ == "__main__":
