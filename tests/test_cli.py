@@ -113,7 +113,7 @@ def test_summary_has_no_sand_diagnostics_without_sand(tiny_dict):
     tiny_dict["body"] = tiny_dict["body"][:1]  # the water column only
     scene = load_scene(tiny_dict)
     zero = errors.Diagnostics(*[jnp.int32(0)] * len(errors.Diagnostics._fields))
-    assert driver._diagnostics(zero, scene, 0)["sand"] is None
+    assert driver._diagnostics(zero, scene, scene.cfg, 0)["sand"] is None
 
 
 def test_bad_scene_exits_1_with_the_message(tiny_toml, tmp_path):
