@@ -32,12 +32,22 @@ from jaxsand.state import SAND, WATER
 def column_scene(material: str, spacing: float) -> dict:
     return {
         "name": f"bench_{material}_column_3d",
-        "domain": {"dim": 3, "lower": [0.0, 0.0, 0.0], "upper": [1.2, 0.3, 0.5],
-                   "spacing": spacing},
+        "domain": {
+            "dim": 3,
+            "lower": [0.0, 0.0, 0.0],
+            "upper": [1.2, 0.3, 0.5],
+            "spacing": spacing,
+        },
         "time": {"duration": 1.0, "frame_every": 0.1},
         "sand": {"density": 1600.0, "friction_angle": 30.0, "cohesion": 0.0},
-        "body": [{"material": material, "shape": "box", "lower": [0.0, 0.0, 0.0],
-                  "upper": [0.3, 0.3, 0.33]}],
+        "body": [
+            {
+                "material": material,
+                "shape": "box",
+                "lower": [0.0, 0.0, 0.0],
+                "upper": [0.3, 0.3, 0.33],
+            }
+        ],
         "output": {"formats": [], "preview": False},
     }
 
@@ -95,16 +105,21 @@ def main() -> None:
     ap.add_argument("--chunks", type=int, default=10)
     args = ap.parse_args()
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}, float32")
-    runs = {m: rollout(m, args.spacing, args.warmup, args.chunk, args.chunks)
-            for m in ("sand", "water")}
+    runs = {
+        m: rollout(m, args.spacing, args.warmup, args.chunk, args.chunks) for m in ("sand", "water")
+    }
     s, w = runs["sand"], runs["water"]
     print("| material | particles | K | ms/step (median) | min–max | rebuild every | t [s] |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     for m, r in runs.items():
-        print(f"| {m} | {r['particles']} | {r['K']} | {r['ms']:.0f} | {r['spread'][0]:.0f}–"
-              f"{r['spread'][1]:.0f} | {r['rebuild_every']:.1f} steps | {r['t']:.3f} |")
-    print(f"sand / water, rollouts: {s['ms'] / w['ms']:.2f}; sand rigid {s['rigid'][0]} "
-          f"particles in {s['rigid'][1]} clusters ({s['rigid'][2]} rounds)")
+        print(
+            f"| {m} | {r['particles']} | {r['K']} | {r['ms']:.0f} | {r['spread'][0]:.0f}–"
+            f"{r['spread'][1]:.0f} | {r['rebuild_every']:.1f} steps | {r['t']:.3f} |"
+        )
+    print(
+        f"sand / water, rollouts: {s['ms'] / w['ms']:.2f}; sand rigid {s['rigid'][0]} "
+        f"particles in {s['rigid'][1]} clusters ({s['rigid'][2]} rounds)"
+    )
 
     # one step without rebuild on the same (developed) sand state, and its parts
     scene, state = s["scene"], s["state"]
@@ -123,19 +138,24 @@ def main() -> None:
         "sand stage (sand)": lambda q: sd.sand_stage(q, rho, f, params, cfg),
         "  pressure + confining pressure": lambda q: sd.pressure_acceleration(q, rho, p, cfg),
         "  velocity gradient (eq. 9)": lambda q: sd.velocity_gradient(q, rho, cfg),
-        "  stress divergence (eqs. 19-20)":
-            lambda q: sd.stress_divergence_acceleration(q, rho, sig, cfg),
+        "  stress divergence (eqs. 19-20)": lambda q: sd.stress_divergence_acceleration(
+            q, rho, sig, cfg
+        ),
         "  rigid clusters": lambda q: sd.rigid_clusters(q, rigid, cfg),
         "neighbor rebuild (both)": lambda q: neighbors.build(q.x, q.alive, cfg),
     }
-    print(f"one step, no rebuild: sand {t_sand:.0f} ms, water {t_water:.0f} ms, "
-          f"ratio {t_sand / t_water:.2f}")
+    print(
+        f"one step, no rebuild: sand {t_sand:.0f} ms, water {t_water:.0f} ms, "
+        f"ratio {t_sand / t_water:.2f}"
+    )
     print("| part | ms |")
     print("|---|---:|")
     for name, fn in parts.items():
         print(f"| {name} | {timed(jax.jit(fn), state, reps=3):.0f} |", flush=True)
-    print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB; "
-          f"compile sand {s['compile_s']:.0f} s, water {w['compile_s']:.0f} s")
+    print(
+        f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB; "
+        f"compile sand {s['compile_s']:.0f} s, water {w['compile_s']:.0f} s"
+    )
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ the mean neighbors per particle, the rebuilds and the peak memory of the process
 from __future__ import annotations
 
 import argparse
+import math
 import resource
 import time
 
@@ -20,7 +21,8 @@ import numpy as np
 
 from jaxsand import load_scene
 from jaxsand import step as st
-from jaxsand.errors import check
+from jaxsand.driver import WALL_GROWTH
+from jaxsand.errors import IMAGE_OVERFLOW, check
 
 
 def dam_break_scene(spacing: float, support: float) -> dict:
@@ -57,7 +59,11 @@ def measure(spacing: float, support: float, warmup: int, chunk: int, chunks: int
     jax.block_until_ready(state)
     compile_s = time.perf_counter() - t0
     for _ in range(max(warmup // chunk - 1, 0)):
-        state, diag = st.advance_jit(state, params, cfg, chunk)
+        start = state
+        state, diag = st.advance_jit(start, params, cfg, chunk)
+        while int(diag.flags) & IMAGE_OVERFLOW:  # size the wall images to the developed flow
+            cfg = cfg.replace(wall_capacity=math.ceil(WALL_GROWTH * int(diag.wall_images)))
+            state, diag = st.advance_jit(start, params, cfg, chunk)
     jax.block_until_ready(state)
     times, rebuilds = [], 0
     for _ in range(chunks):
@@ -72,6 +78,7 @@ def measure(spacing: float, support: float, warmup: int, chunk: int, chunks: int
         "particles": n,
         "capacity": cfg.capacity,
         "K": cfg.neighbor_capacity,
+        "wall_rows": cfg.image_rows,
         "ms_per_step": 1e3 * float(np.median(times)),
         "ms_spread": (1e3 * min(times), 1e3 * max(times)),
         "neighbors_per_particle": float(np.mean(np.sum(nbr < cfg.capacity, axis=1))),
@@ -100,16 +107,16 @@ def main() -> None:
     )
     print(
         "| particles | ms/step (median) | min–max | µs/particle/step | neighbors | "
-        "rebuild every | peak RSS MB |"
+        "rebuild every | wall-image rows | peak RSS MB |"
     )
-    print("|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
     for dx in spacings:
         r = measure(dx, args.support, args.warmup, args.chunk, args.chunks)
         print(
             f"| {r['particles']} | {r['ms_per_step']:.1f} | {r['ms_spread'][0]:.1f}–"
             f"{r['ms_spread'][1]:.1f} | {1e3 * r['ms_per_step'] / r['particles']:.2f} | "
             f"{r['neighbors_per_particle']:.1f} | {r['rebuild_every']:.1f} steps | "
-            f"{r['peak_rss_mb']:.0f} |",
+            f"{r['wall_rows']} | {r['peak_rss_mb']:.0f} |",
             flush=True,
         )
 
