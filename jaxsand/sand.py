@@ -291,6 +291,29 @@ def rigid_weight(margin: jnp.ndarray, temperature, smooth: bool) -> jnp.ndarray:
     return is_rigid(margin).astype(margin.dtype)
 
 
+def sliding_margin(a_rel, a_support, rho, spacing: float, friction_angle, cohesion):
+    """Coulomb's static test of a rigid particle on its support (not in the thesis; see below):
+
+        m = ρ Δx (tan φ |a_s| − |a_t|) + c,   a_t = a_rel − (a_rel·n) n,   n = a_s / |a_s|,
+
+    a_s [C, d] the acceleration of the pressure (sand's and the walls') that holds the particle,
+    a_rel [C, d] what the rest of the forces leave unbalanced relative to the particle's cluster
+    (``cluster_acceleration``), ρ [C]; rigid where m > 0. In a slope at rest the pressure grows
+    with depth, so a_s is normal to the slope with |a_s| = g cos β and a_t = g sin β along it at
+    every depth: the test is the infinite-slope criterion tan β < tan φ, and cohesion holds one
+    particle layer, c/(ρ Δx). The rigid test of eq. (12) alone sees only the stress that would stop
+    the particle's motion relative to its neighbours (σ_r ∝ Δx² ∇a), which vanishes where a whole
+    slope would slide together; without this test rigid heaps held the slopes their last
+    avalanches left (30° for φ = 25°, 42° for φ = 35°). Returns [C] in Pa.
+    """
+    s_norm, held = _safe_norm(jnp.sum(a_support * a_support, axis=-1))
+    n = jnp.where(held[:, None], a_support / jnp.where(held, s_norm, 1.0)[:, None], 0.0)
+    a_t = a_rel - jnp.sum(a_rel * n, axis=-1, keepdims=True) * n
+    t_norm, _ = _safe_norm(jnp.sum(a_t * a_t, axis=-1))
+    pressed = jnp.maximum(-jnp.sum((a_rel - a_support) * n, axis=-1), 0.0)
+    return rho * spacing * (jnp.tan(friction_angle) * pressed - t_norm) + cohesion
+
+
 # ---------------------------------------------------------------------------------------------
 # 6. rigid clusters (connected components)
 # ---------------------------------------------------------------------------------------------
@@ -395,6 +418,18 @@ class ClusterFrame(NamedTuple):
 
 def _segsum(values, seg, n):
     return jax.ops.segment_sum(values, seg, num_segments=n)
+
+
+def cluster_acceleration(acc, mass, labels, rigid_mask) -> jnp.ndarray:
+    """[C, d] the mean acceleration Σ m_i a_i / Σ m_i of each rigid particle's cluster (thesis
+    eq. 13 over M_k), zero off clusters. acc [C, d], mass [C], labels [C], rigid_mask [C]."""
+    c = acc.shape[0]
+    seg = jnp.where(rigid_mask, labels, c).astype(jnp.int32)
+    m = jnp.where(rigid_mask, mass, 0.0)
+    m_k = _segsum(m, seg, c + 1)
+    f_k = _segsum(m[:, None] * acc, seg, c + 1)
+    a_k = f_k / jnp.where(m_k > 0, m_k, 1.0)[:, None]
+    return jnp.where(rigid_mask[:, None], a_k[seg], 0.0)
 
 
 def cluster_inertia(mass, r, seg, n, dim: int) -> jnp.ndarray:
@@ -773,7 +808,11 @@ def sand_stage(state: State, rho, force_other, params: Params, cfg: Config, dt=N
          rigid weight w (hard, or the sigmoid of Config.smooth_yield). At rest under gravity the
          pressure balances the weight, D* = 0 and the particle is rigid; where the pressure cannot
          hold the sand (a free face, a slope) v* shears and the test compares the stress that
-         would stop it with the strength;
+         would stop it with the strength; then clusters of the rigid particles, and the static
+         test ``sliding_margin`` of each rigid particle away from the walls against what its
+         cluster does (the margin is the smaller of the two): a slope steeper than φ yields even
+         where it would slide as a whole. Particles it releases leave their clusters (the labels
+         are not propagated again; a cluster it splits moves as one body for this step);
       3. frictional flow: a_f = ∇·((1 − w) σ_f(D*, p̄))/ρ (eqs. 8, 19–20); rigid particles carry
          only the isotropic pressure, so the forces inside a cluster are central and cancel in
          its force and torque; a = a_p + a_f; Coulomb wall friction (μ = tan φ) on the predicted
@@ -817,6 +856,17 @@ def sand_stage(state: State, rho, force_other, params: Params, cfg: Config, dt=N
     margin = mohr_coulomb_margin(trial_stress(pt.confining, sigma_r), phi, coh)
     w = jnp.where(sand, rigid_weight(margin, params.yield_temperature, cfg.smooth_yield), 0.0)
     rigid = sand & jax.lax.stop_gradient(w > 0.5)
+    clusters = rigid_clusters(state, rigid, cfg)
+
+    # the static test of the rigid particles, relative to their cluster's motion
+    a_held = a_p + floor_friction(state.x, v_star, a_wall, dt, jnp.tan(phi), cfg) / dt
+    a_rel = a_held - cluster_acceleration(a_held, state.mass, clusters.labels, rigid)
+    slide = sliding_margin(a_rel, pt.acceleration + a_wall, rho_s, cfg.spacing, phi, coh)
+    away = jnp.all(a_wall == 0.0, axis=-1)  # against a wall its friction and eq. (10) decide
+    margin = jnp.where(rigid & away, jnp.minimum(margin, slide), margin)
+    w = jnp.where(sand, rigid_weight(margin, params.yield_temperature, cfg.smooth_yield), 0.0)
+    rigid = sand & jax.lax.stop_gradient(w > 0.5)
+    labels = jnp.where(rigid, clusters.labels, state.x.shape[0])
 
     sigma_f = (1.0 - w)[:, None, None] * frictional_stress(d_rate, pt.confining, phi, dim)
     acc = a_p + stress_divergence_acceleration(state, rho_s, sigma_f, cfg)
@@ -825,9 +875,8 @@ def sand_stage(state: State, rho, force_other, params: Params, cfg: Config, dt=N
 
     v_flow = state.v + dt * acc
     x_flow = state.x + dt * v_flow
-    clusters = rigid_clusters(state, rigid, cfg)
     body = rigid_body_motion(
-        state.x, state.v, state.mass, state.mass[:, None] * acc, clusters.labels, rigid, dt, dim
+        state.x, state.v, state.mass, state.mass[:, None] * acc, labels, rigid, dt, dim
     )
     wr = jnp.where(rigid, w, 0.0)[:, None]
     v_new = v_flow + wr * (body.v - v_flow)
@@ -837,12 +886,13 @@ def sand_stage(state: State, rho, force_other, params: Params, cfg: Config, dt=N
         v=jnp.where(sand[:, None], v_new, state.v),
         acceleration=acc,
         rigid_weight=w,
-        labels=clusters.labels,
+        labels=labels,
         pressure=p,
     )
+    members = _segsum(rigid.astype(jnp.int32), labels, state.x.shape[0] + 1)[:-1]
     diag = SandDiagnostics(
         n_rigid=jnp.sum(rigid).astype(jnp.int32),
-        n_clusters=clusters.count,
+        n_clusters=jnp.sum(members > 0).astype(jnp.int32),
         cluster_rounds=clusters.rounds,
         n_sand=jnp.sum(sand).astype(jnp.int32),
     )
