@@ -21,6 +21,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from warmup import warm_up
 
 from jaxsand import fluid, load_scene, neighbors
 from jaxsand import sand as sd
@@ -71,9 +72,7 @@ def rollout(material: str, spacing: float, warmup: int, chunk: int, chunks: int)
     state, diag = st.advance_jit(state, params, cfg, chunk)
     jax.block_until_ready(state)
     compile_s = time.perf_counter() - t0
-    for _ in range(max(warmup // chunk - 1, 0)):
-        state, diag = st.advance_jit(state, params, cfg, chunk)
-    jax.block_until_ready(state)
+    state, cfg = warm_up(state, params, cfg, chunk, max(warmup // chunk - 1, 0))
     times, rebuilds, rigid = [], 0, []
     for _ in range(chunks):
         t0 = time.perf_counter()
@@ -85,6 +84,7 @@ def rollout(material: str, spacing: float, warmup: int, chunk: int, chunks: int)
         check(diag, cfg)
     return dict(
         scene=scene,
+        cfg=cfg,
         state=state,
         particles=int(np.sum(np.asarray(state.alive))),
         K=cfg.neighbor_capacity,
@@ -122,8 +122,8 @@ def main() -> None:
     )
 
     # one step without rebuild on the same (developed) sand state, and its parts
-    scene, state = s["scene"], s["state"]
-    cfg, params = scene.cfg, scene.params
+    scene, state, cfg = s["scene"], s["state"], s["cfg"]
+    params = scene.params
     as_water = state._replace(kind=jnp.where(state.kind == SAND, WATER, state.kind))
     step = jax.jit(lambda q: st.step(q, params, cfg))
     t_sand, t_water = timed(step, state), timed(step, as_water)

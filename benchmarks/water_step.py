@@ -12,17 +12,16 @@ the mean neighbors per particle, the rebuilds and the peak memory of the process
 from __future__ import annotations
 
 import argparse
-import math
 import resource
 import time
 
 import jax
 import numpy as np
+from warmup import warm_up
 
 from jaxsand import load_scene
 from jaxsand import step as st
-from jaxsand.driver import WALL_GROWTH
-from jaxsand.errors import IMAGE_OVERFLOW, check
+from jaxsand.errors import check
 
 
 def dam_break_scene(spacing: float, support: float) -> dict:
@@ -58,13 +57,7 @@ def measure(spacing: float, support: float, warmup: int, chunk: int, chunks: int
     state, diag = st.advance_jit(state, params, cfg, chunk)
     jax.block_until_ready(state)
     compile_s = time.perf_counter() - t0
-    for _ in range(max(warmup // chunk - 1, 0)):
-        start = state
-        state, diag = st.advance_jit(start, params, cfg, chunk)
-        while int(diag.flags) & IMAGE_OVERFLOW:  # size the wall images to the developed flow
-            cfg = cfg.replace(wall_capacity=math.ceil(WALL_GROWTH * int(diag.wall_images)))
-            state, diag = st.advance_jit(start, params, cfg, chunk)
-    jax.block_until_ready(state)
+    state, cfg = warm_up(state, params, cfg, chunk, max(warmup // chunk - 1, 0))
     times, rebuilds = [], 0
     for _ in range(chunks):
         t0 = time.perf_counter()

@@ -80,7 +80,7 @@ def _diagnostics(diag: Diagnostics, scene: Scene, cfg, max_clusters: int) -> dic
     }
 
 
-def _more_wall_rows(cfg, diag: Diagnostics):
+def more_wall_rows(cfg, diag: Diagnostics):
     """cfg with WALL_GROWTH times the wall-image rows ``diag`` needed."""
     return cfg.replace(wall_capacity=math.ceil(WALL_GROWTH * int(diag.wall_images)))
 
@@ -133,7 +133,7 @@ def simulate(scene: Scene, out_dir: str | Path | None = None, progress: bool = T
     try:
         state, total = initialize_jit(scene.state, params, cfg)
         while int(total.flags) & errors.IMAGE_OVERFLOW:
-            cfg = _more_wall_rows(cfg, total)
+            cfg = more_wall_rows(cfg, total)
             state, total = initialize_jit(scene.state, params, cfg)
         errors.check(total, cfg, where="initial state")
         frames.append(frame_from_state(state, 0.0))
@@ -152,7 +152,7 @@ def simulate(scene: Scene, out_dir: str | Path | None = None, progress: bool = T
                 start, recompile_s = state, 0.0
                 state, diag = jax.block_until_ready(advance(start, params))
                 while int(diag.flags) & errors.IMAGE_OVERFLOW:
-                    cfg = _more_wall_rows(cfg, diag)
+                    cfg = more_wall_rows(cfg, diag)
                     bar.write(f"frame {k}: [neighbors] wall_capacity raised to {cfg.image_rows}")
                     c0 = time.perf_counter()
                     advance = advance_jit.lower(start, params, cfg, spf).compile()
