@@ -92,26 +92,21 @@ def check(diag: Diagnostics, cfg, capacity: int | None = None, where: str = "") 
             f"the flow reached {speed:.3g} m/s, beyond what dt = {cfg.dt:g} s resolves (CFL); "
             "lower [time] dt or raise [water] speed_of_sound"
         )
-    if flags & NEIGHBOR_OVERFLOW:
-        need = int(np.max(np.asarray(diag.max_neighbors)))
-        msgs.append(
-            f"neighbor list overflow: a particle has {need} neighbors but "
-            f"neighbors.capacity is {cfg.neighbor_capacity}; raise [neighbors] capacity to at "
-            f"least {need}"
-        )
-    if flags & CELL_OVERFLOW:
-        need = int(np.max(np.asarray(diag.max_occupancy)))
-        msgs.append(
-            f"search cell overflow: a cell holds {need} particles but neighbors.cell_capacity is "
-            f"{cfg.cell_capacity}; raise [neighbors] cell_capacity to at least {need}"
-        )
-    if flags & IMAGE_OVERFLOW:
-        need = int(np.max(np.asarray(diag.wall_images)))
-        msgs.append(
-            f"wall image overflow: {need} particle-wall images were needed but "
-            f"neighbors.wall_capacity is {cfg.image_rows}; raise [neighbors] wall_capacity to at "
-            f"least {need}"
-        )
+    sizes = (
+        (NEIGHBOR_OVERFLOW, diag.max_neighbors, "capacity", cfg.neighbor_capacity,
+         "neighbor list overflow: a particle has {} neighbors"),
+        (CELL_OVERFLOW, diag.max_occupancy, "cell_capacity", cfg.cell_capacity,
+         "search cell overflow: a cell holds {} particles"),
+        (IMAGE_OVERFLOW, diag.wall_images, "wall_capacity", cfg.image_rows,
+         "wall image overflow: {} particle-wall images were needed"),
+    )  # fmt: skip
+    for flag, needed, key, have, problem in sizes:
+        if flags & flag:
+            need = int(np.max(np.asarray(needed)))
+            msgs.append(
+                f"{problem.format(need)} but neighbors.{key} is {have}; raise [neighbors] {key} "
+                f"to at least {need}"
+            )
     if flags & POOL_EXHAUSTED:
         need = int(np.max(np.asarray(diag.pool_requests)))
         msgs.append(
