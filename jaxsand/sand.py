@@ -294,17 +294,19 @@ def rigid_weight(margin: jnp.ndarray, temperature, smooth: bool) -> jnp.ndarray:
 def sliding_margin(a_rel, a_support, rho, spacing: float, friction_angle, cohesion):
     """Coulomb's static test of a rigid particle on its support (not in the thesis; see below):
 
-        m = ρ Δx (tan φ |a_s| − |a_t|) + c,   a_t = a_rel − (a_rel·n) n,   n = a_s / |a_s|,
+        m = ρ Δx (tan φ · N − |a_t|) + c,   N = max(−(a_rel − a_s)·n, 0),   n = a_s / |a_s|,
+        a_t = a_rel − (a_rel·n) n,
 
     a_s [C, d] the acceleration of the pressure (sand's and the walls') that holds the particle,
-    a_rel [C, d] what the rest of the forces leave unbalanced relative to the particle's cluster
-    (``cluster_acceleration``), ρ [C]; rigid where m > 0. In a slope at rest the pressure grows
-    with depth, so a_s is normal to the slope with |a_s| = g cos β and a_t = g sin β along it at
-    every depth: the test is the infinite-slope criterion tan β < tan φ, and cohesion holds one
-    particle layer, c/(ρ Δx). The rigid test of eq. (12) alone sees only the stress that would stop
-    the particle's motion relative to its neighbours (σ_r ∝ Δx² ∇a), which vanishes where a whole
-    slope would slide together; without this test rigid heaps held the slopes their last
-    avalanches left (30° for φ = 25°, 42° for φ = 35°). Returns [C] in Pa.
+    n its direction; a_rel [C, d] the particle's acceleration from all forces relative to its
+    cluster's (``cluster_acceleration``); N the rest of the forces pressing it onto its support;
+    ρ [C]; rigid where m > 0. For a slope at rest the pressure grows with depth and holds the
+    particle along the slope's normal: N = g cos β and a_t = g sin β at every depth, and the test
+    is the infinite-slope criterion tan β < tan φ; cohesion holds one particle layer, c/(ρ Δx).
+    The rigid test of eq. (12) alone sees only the stress that would stop the particle's motion
+    relative to its neighbours (σ_r ∝ Δx² ∇a), which vanishes where a whole slope would slide
+    together; without this test rigid heaps held the slopes their last avalanches left (30° for
+    φ = 25°, 42° for φ = 35°). Returns [C] in Pa.
     """
     s_norm, held = _safe_norm(jnp.sum(a_support * a_support, axis=-1))
     n = jnp.where(held[:, None], a_support / jnp.where(held, s_norm, 1.0)[:, None], 0.0)

@@ -756,3 +756,22 @@ def test_sand_water_interface_conserves_momentum_through_the_step():
     sand_rows = np.asarray(s.kind) == SAND
     p_sand = (m[sand_rows] * np.asarray(s1.v, np.float64)[sand_rows]).sum(0)
     assert p_sand[0] > 0.05 * p0[0]  # momentum went into the sand
+
+
+def test_sliding_margin_is_the_infinite_slope_criterion():
+    """On a slope of angle β at rest the support holds g cos β along the normal and leaves g sin β
+    along the slope: the margin changes sign at β = φ, and cohesion c adds c to it."""
+    g = 9.81
+    phi = np.deg2rad(30.0)
+    for beta_deg, sign in ((28.0, 1.0), (32.0, -1.0)):
+        beta = np.deg2rad(beta_deg)
+        normal = jnp.array([[-np.sin(beta), np.cos(beta)]])  # outward normal of the slope
+        support = g * np.cos(beta) * normal
+        a_rel = support + jnp.array([[0.0, -g]])  # gravity plus the support, cluster at rest
+        rho = jnp.array([1600.0])
+        m = sand.sliding_margin(a_rel, support, rho, 0.005, phi, 0.0)
+        want = 1600.0 * 0.005 * g * (np.tan(phi) * np.cos(beta) - np.sin(beta))
+        np.testing.assert_allclose(np.asarray(m), [want], rtol=1e-4)
+        assert np.sign(float(m[0])) == sign
+        m_c = sand.sliding_margin(a_rel, support, rho, 0.005, phi, 25.0)
+        np.testing.assert_allclose(np.asarray(m_c - m), [25.0], rtol=1e-4)
