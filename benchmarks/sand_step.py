@@ -21,12 +21,11 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from warmup import warm_up
+from timing import develop, timed_chunks
 
 from jaxsand import fluid, load_scene, neighbors
 from jaxsand import sand as sd
 from jaxsand import step as st
-from jaxsand.errors import check
 from jaxsand.state import SAND, WATER
 
 
@@ -66,32 +65,21 @@ def timed(fn, *args, reps: int = 5) -> float:
 
 def rollout(material: str, spacing: float, warmup: int, chunk: int, chunks: int):
     scene = load_scene(column_scene(material, spacing))
-    cfg, params = scene.cfg, scene.params
-    t0 = time.perf_counter()
-    state, diag = st.initialize_jit(scene.state, params, cfg)
-    state, diag = st.advance_jit(state, params, cfg, chunk)
-    jax.block_until_ready(state)
-    compile_s = time.perf_counter() - t0
-    state, cfg = warm_up(state, params, cfg, chunk, max(warmup // chunk - 1, 0))
-    times, rebuilds, rigid = [], 0, []
-    for _ in range(chunks):
-        t0 = time.perf_counter()
-        state, diag = st.advance_jit(state, params, cfg, chunk)
-        jax.block_until_ready(state)
-        times.append((time.perf_counter() - t0) / chunk)
-        rebuilds += int(diag.rebuilds)
-        rigid.append((int(diag.n_rigid), int(diag.n_clusters), int(diag.cluster_rounds)))
-        check(diag, cfg)
+    params = scene.params
+    state, cfg, compile_s = develop(scene, chunk, warmup)
+    state, ms, spread, diags = timed_chunks(state, params, cfg, chunk, chunks)
+    rebuilds = sum(int(d.rebuilds) for d in diags)
+    last = diags[-1]
     return dict(
         scene=scene,
         cfg=cfg,
         state=state,
         particles=int(np.sum(np.asarray(state.alive))),
         K=cfg.neighbor_capacity,
-        ms=1e3 * float(np.median(times)),
-        spread=(1e3 * min(times), 1e3 * max(times)),
+        ms=ms,
+        spread=spread,
         rebuild_every=chunk * chunks / max(rebuilds, 1),
-        rigid=rigid[-1],
+        rigid=(int(last.n_rigid), int(last.n_clusters), int(last.cluster_rounds)),
         compile_s=compile_s,
         t=(warmup + chunk * chunks) * cfg.dt,
     )

@@ -13,15 +13,12 @@ from __future__ import annotations
 
 import argparse
 import resource
-import time
 
 import jax
 import numpy as np
-from warmup import warm_up
+from timing import develop, timed_chunks
 
 from jaxsand import load_scene
-from jaxsand import step as st
-from jaxsand.errors import check
 
 
 def dam_break_scene(spacing: float, support: float) -> dict:
@@ -50,30 +47,19 @@ def dam_break_scene(spacing: float, support: float) -> dict:
 
 def measure(spacing: float, support: float, warmup: int, chunk: int, chunks: int) -> dict:
     scene = load_scene(dam_break_scene(spacing, support))
-    cfg, params = scene.cfg, scene.params
+    params = scene.params
     n = int(np.sum(np.asarray(scene.state.alive)))
-    t0 = time.perf_counter()
-    state, diag = st.initialize_jit(scene.state, params, cfg)
-    state, diag = st.advance_jit(state, params, cfg, chunk)
-    jax.block_until_ready(state)
-    compile_s = time.perf_counter() - t0
-    state, cfg = warm_up(state, params, cfg, chunk, max(warmup // chunk - 1, 0))
-    times, rebuilds = [], 0
-    for _ in range(chunks):
-        t0 = time.perf_counter()
-        state, diag = st.advance_jit(state, params, cfg, chunk)
-        jax.block_until_ready(state)
-        times.append((time.perf_counter() - t0) / chunk)
-        rebuilds += int(diag.rebuilds)
-        check(diag, cfg)
+    state, cfg, compile_s = develop(scene, chunk, warmup)
+    state, ms, spread, diags = timed_chunks(state, params, cfg, chunk, chunks)
+    rebuilds = sum(int(d.rebuilds) for d in diags)
     nbr = np.asarray(state.nbr)[np.asarray(state.alive)]
     return {
         "particles": n,
         "capacity": cfg.capacity,
         "K": cfg.neighbor_capacity,
         "wall_rows": cfg.image_rows,
-        "ms_per_step": 1e3 * float(np.median(times)),
-        "ms_spread": (1e3 * min(times), 1e3 * max(times)),
+        "ms_per_step": ms,
+        "ms_spread": spread,
         "neighbors_per_particle": float(np.mean(np.sum(nbr < cfg.capacity, axis=1))),
         "rebuild_every": chunk * chunks / max(rebuilds, 1),
         "dt": cfg.dt,

@@ -81,8 +81,10 @@ def _diagnostics(diag: Diagnostics, scene: Scene, cfg, max_clusters: int) -> dic
 
 
 def more_wall_rows(cfg, diag: Diagnostics):
-    """cfg with WALL_GROWTH times the wall-image rows ``diag`` needed."""
-    return cfg.replace(wall_capacity=math.ceil(WALL_GROWTH * int(diag.wall_images)))
+    """cfg with WALL_GROWTH times the wall-image rows ``diag`` needed, at most the (2^d − 1) per
+    slot that can never overflow."""
+    rows = math.ceil(WALL_GROWTH * int(diag.wall_images))
+    return cfg.replace(wall_capacity=min(rows, (2**cfg.dim - 1) * cfg.capacity))
 
 
 def simulate(scene: Scene, out_dir: str | Path | None = None, progress: bool = True) -> Result:

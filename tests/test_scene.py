@@ -88,6 +88,11 @@ MALFORMED = [
     ),
     ("preview type", _set("output", {"preview": "yes"}), "[output] preview must be true or false"),
     ("neighbor capacity", _set("neighbors", {"capacity": 0}), "[neighbors] capacity must be > 0"),
+    (
+        "wall capacity",
+        _set("neighbors", {"wall_capacity": -5}),
+        "[neighbors] wall_capacity must be > 0",
+    ),
     ("negative damping", _set("time.damping", -1.0), "[time] damping must be >= 0, got -1.0"),
     ("damping type", _set("time.damping", "0.1"), "[time] damping must be a number, got '0.1'"),
     (
