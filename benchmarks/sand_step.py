@@ -8,8 +8,12 @@ of ``--chunk`` steps (neighbor rebuilds included as they fall) and print the med
 Then, on the same frozen sand state, one step of each material jitted alone (no rebuild), and the
 parts of the sand step, so that the ratio sand / water can be read with and without the rebuilds.
 
-    python benchmarks/sand_step.py
+    python benchmarks/sand_step.py                    # the default pair loop (compiled)
+    python benchmarks/sand_step.py --pair-loop scan   # both materials on the JAX pair sums
     python benchmarks/sand_step.py --spacing 0.02     # ~3,400 particles, a quick look
+
+The compiled loops (``jaxsand.native``) cover the neighbor build, the densities, the wall images
+and the water forces; sand's own pair terms are JAX code under every pair loop.
 """
 
 from __future__ import annotations
@@ -26,10 +30,11 @@ from timing import develop, timed_chunks
 from jaxsand import fluid, load_scene, neighbors
 from jaxsand import sand as sd
 from jaxsand import step as st
+from jaxsand.params import PAIR_LOOPS
 from jaxsand.state import SAND, WATER
 
 
-def column_scene(material: str, spacing: float) -> dict:
+def column_scene(material: str, spacing: float, pair_loop: str) -> dict:
     return {
         "name": f"bench_{material}_column_3d",
         "domain": {
@@ -48,6 +53,7 @@ def column_scene(material: str, spacing: float) -> dict:
                 "upper": [0.3, 0.3, 0.33],
             }
         ],
+        "neighbors": {"pair_loop": pair_loop},
         "output": {"formats": [], "preview": False},
     }
 
@@ -63,8 +69,8 @@ def timed(fn, *args, reps: int = 5) -> float:
     return 1e3 * float(np.median(times))
 
 
-def rollout(material: str, spacing: float, warmup: int, chunk: int, chunks: int):
-    scene = load_scene(column_scene(material, spacing))
+def rollout(material: str, spacing: float, warmup: int, chunk: int, chunks: int, loop: str):
+    scene = load_scene(column_scene(material, spacing, loop))
     params = scene.params
     state, cfg, compile_s = develop(scene, chunk, warmup)
     state, ms, spread, diags = timed_chunks(state, params, cfg, chunk, chunks)
@@ -91,10 +97,12 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=200)
     ap.add_argument("--chunk", type=int, default=20)
     ap.add_argument("--chunks", type=int, default=10)
+    ap.add_argument("--pair-loop", choices=PAIR_LOOPS, default="native")
     args = ap.parse_args()
-    print(f"jax {jax.__version__} on {jax.devices()[0].platform}, float32")
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform}, float32, {args.pair_loop}")
     runs = {
-        m: rollout(m, args.spacing, args.warmup, args.chunk, args.chunks) for m in ("sand", "water")
+        m: rollout(m, args.spacing, args.warmup, args.chunk, args.chunks, args.pair_loop)
+        for m in ("sand", "water")
     }
     s, w = runs["sand"], runs["water"]
     print("| material | particles | K | ms/step (median) | min–max | rebuild every | t [s] |")

@@ -5,8 +5,11 @@ For each size: compile, run `--warmup` steps so the flow develops, then time `--
 `--chunk` steps (neighbor rebuilds included, as they fall) and print the median ms per step,
 the mean neighbors per particle, the rebuilds and the peak memory of the process.
 
-    python benchmarks/water_step.py              # the 35k scene
-    python benchmarks/water_step.py --scaling    # also ~4k, 16k and 64k particles
+    python benchmarks/water_step.py                  # the 35k scene, compiled pair loops
+    python benchmarks/water_step.py --scaling        # also ~4k, 16k and 64k particles
+    python benchmarks/water_step.py --compare scan   # and the 35k scene on the JAX pair sums
+
+The peak memory is read before the ``--compare`` run, so it is that of the first configuration.
 """
 
 from __future__ import annotations
@@ -19,9 +22,10 @@ import numpy as np
 from timing import develop, timed_chunks
 
 from jaxsand import load_scene
+from jaxsand.params import PAIR_LOOPS
 
 
-def dam_break_scene(spacing: float, support: float) -> dict:
+def dam_break_scene(spacing: float, support: float, pair_loop: str = "native") -> dict:
     return {
         "name": "bench_dam_break_3d",
         "domain": {
@@ -41,12 +45,15 @@ def dam_break_scene(spacing: float, support: float) -> dict:
                 "upper": [1.228, 1.0, 0.55],
             }
         ],
+        "neighbors": {"pair_loop": pair_loop},
         "output": {"formats": [], "preview": False},
     }
 
 
-def measure(spacing: float, support: float, warmup: int, chunk: int, chunks: int) -> dict:
-    scene = load_scene(dam_break_scene(spacing, support))
+def measure(
+    spacing: float, support: float, warmup: int, chunk: int, chunks: int, pair_loop: str
+) -> dict:
+    scene = load_scene(dam_break_scene(spacing, support, pair_loop))
     params = scene.params
     n = int(np.sum(np.asarray(scene.state.alive)))
     state, cfg, compile_s = develop(scene, chunk, warmup)
@@ -75,6 +82,8 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=20)
     ap.add_argument("--chunks", type=int, default=10)
     ap.add_argument("--scaling", action="store_true", help="also run ~4k, 16k and 64k particles")
+    ap.add_argument("--pair-loop", choices=PAIR_LOOPS, default="native")
+    ap.add_argument("--compare", choices=PAIR_LOOPS, help="also time the 35k scene with this")
     args = ap.parse_args()
     spacings = [0.0268]
     if args.scaling:
@@ -85,19 +94,28 @@ def main() -> None:
         f"{args.support} spacings"
     )
     print(
-        "| particles | ms/step (median) | min–max | µs/particle/step | neighbors | "
+        "| pair loop | particles | ms/step (median) | min–max | µs/particle/step | neighbors | "
         "rebuild every | wall-image rows | peak RSS MB |"
     )
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for dx in spacings:
-        r = measure(dx, args.support, args.warmup, args.chunk, args.chunks)
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    runs = [(dx, args.pair_loop) for dx in spacings]
+    if args.compare:
+        runs.append((0.0268, args.compare))
+    medians = {}
+    for dx, loop in runs:
+        r = measure(dx, args.support, args.warmup, args.chunk, args.chunks, loop)
+        medians[(r["particles"], loop)] = r["ms_per_step"]
         print(
-            f"| {r['particles']} | {r['ms_per_step']:.1f} | {r['ms_spread'][0]:.1f}–"
+            f"| {loop} | {r['particles']} | {r['ms_per_step']:.1f} | {r['ms_spread'][0]:.1f}–"
             f"{r['ms_spread'][1]:.1f} | {1e3 * r['ms_per_step'] / r['particles']:.2f} | "
             f"{r['neighbors_per_particle']:.1f} | {r['rebuild_every']:.1f} steps | "
             f"{r['wall_rows']} | {r['peak_rss_mb']:.0f} |",
             flush=True,
         )
+    if args.compare:
+        n = max(p for p, loop in medians if loop == args.compare)
+        ratio = medians[(n, args.compare)] / medians[(n, args.pair_loop)]
+        print(f"\n{args.compare} / {args.pair_loop} at {n} particles: {ratio:.2f}x")
 
 
 if __name__ == "__main__":

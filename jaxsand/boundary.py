@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import kernels
+from . import kernels, native
 from .neighbors import FAR, pad, pair_sum
 from .params import Config
 
@@ -62,6 +62,10 @@ def face_sets(dim: int) -> np.ndarray:
 def find_images(x: jnp.ndarray, alive: jnp.ndarray, h: jnp.ndarray, cfg: Config) -> Images:
     """The image rows of particles at x [C, d] (alive [C], supports h [C])."""
     x = jax.lax.stop_gradient(x)
+    if native.applies(x, cfg):
+        return Images(
+            *native.find_images(x, alive, jax.lax.stop_gradient(h), cfg, face_sets(cfg.dim))
+        )
     c = x.shape[0]
     lo = jnp.asarray(cfg.lower, x.dtype)
     hi = jnp.asarray(cfg.upper, x.dtype)
@@ -160,10 +164,19 @@ def image_pressure_acceleration(x, h, rho, p, mass, nbr, images: Images, cfg: Co
     return _image_sum(term, images, nbr, own, other, cfg)
 
 
-def _table(values: str, q: jnp.ndarray, cfg: Config) -> jnp.ndarray:
+def _tables(q: jnp.ndarray, cfg: Config) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(vn(q), vt(q)) of ``kernels.wall_tables``, interpolated linearly on its uniform grid of q
+    and held at the end values beyond it (as ``jnp.interp``, without its search). q [any]."""
     qs, vn, vt = kernels.wall_tables(cfg.dim, round(cfg.spacing / cfg.support, 6))
-    table = {"vn": vn, "vt": vt}[values]
-    return jnp.interp(q, jnp.asarray(qs, q.dtype), jnp.asarray(table, q.dtype))
+    t = jnp.clip((q - qs[0]) / (qs[1] - qs[0]), 0.0, len(qs) - 1)
+    i = jnp.minimum(jnp.floor(t).astype(jnp.int32), len(qs) - 2)
+    frac = t - i
+    out = []
+    for table in (vn, vt):
+        table = jnp.asarray(table, q.dtype)
+        lo = table[i]
+        out.append(lo + frac * (table[i + 1] - lo))
+    return out[0], out[1]
 
 
 def wall_viscous_acceleration(x, v, h, rho, rho0, alpha, sound_speed, cfg: Config):
@@ -178,9 +191,9 @@ def wall_viscous_acceleration(x, v, h, rho, rho0, alpha, sound_speed, cfg: Confi
     h_ = h[:, None]
     rho0_ = jnp.reshape(rho0, (-1, 1)) if jnp.ndim(rho0) else rho0
     coef = alpha * sound_speed * rho0_ / ((rho[:, None] + rho0_) * h_)
-    vn_lo, vn_hi = _table("vn", d_lo / h_, cfg), _table("vn", d_hi / h_, cfg)
+    (vn_lo, vt_lo), (vn_hi, vt_hi) = _tables(d_lo / h_, cfg), _tables(d_hi / h_, cfg)
     normal = jnp.minimum(v, 0.0) * vn_lo + jnp.maximum(v, 0.0) * vn_hi  # only towards a face
-    vt_faces = _table("vt", d_lo / h_, cfg) + _table("vt", d_hi / h_, cfg)  # [C, d], per axis
+    vt_faces = vt_lo + vt_hi  # [C, d], per axis
     along = jnp.sum(vt_faces, axis=-1, keepdims=True) - vt_faces  # faces parallel to each axis
     return -coef * (normal + along * v)
 

@@ -11,7 +11,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from . import kernels
+from . import kernels, native
 from .boundary import (
     Images,
     find_images,
@@ -76,23 +76,32 @@ def wall_images(state: State, cfg: Config) -> Images:
     return find_images(state.x, state.alive, safe_support(state), cfg)
 
 
-def density_summation(state: State, params: Params, cfg: Config, images: Images | None = None):
-    """Thesis eq. (6): ρ_i = Σ_j m_j W̄(x_ij) including i itself, plus the share of the wall
-    images (``boundary.image_density``). [C]. ``images`` defaults to ``wall_images(state)``."""
-    x_pad = pad(state.x, FAR)
-    h = safe_support(state)
+def density_sum(x, h, mass, nbr, images: Images, cfg: Config) -> jnp.ndarray:
+    """Thesis eq. (6): Σ_j m_j W̄(x_ij) over the neighbors, i itself and the wall images
+    (``boundary.image_density``). x [C, d]; h (``safe_support``), mass [C]; nbr [C, K]. [C]"""
     uniform = cfg.uniform_support
-    own = (state.x, None if uniform else h)
-    other = (x_pad, None if uniform else pad(state.h, 1.0), pad(state.mass, 0.0))
+    own = (x, None if uniform else h)
+    other = (pad(x, FAR), None if uniform else pad(h, 1.0), pad(mass, 0.0))
 
     def term(o, t):
         g = pair_geometry(o[0], t[0], o[1], t[1], cfg.dim, _uniform(cfg))
         return t[2] * g.w
 
-    rho = pair_sum(term, state.nbr, own, other, cfg.pair_loop)
-    rho = rho + state.mass * kernels.w(0.0, h, cfg.dim)
+    rho = pair_sum(term, nbr, own, other, cfg.pair_loop)
+    rho = rho + mass * kernels.w(0.0, h, cfg.dim)
+    return rho + image_density(x, h, mass, nbr, images, cfg)
+
+
+_density_sum_native = native.compiled(density_sum, native.density, n_diff=3)
+
+
+def density_summation(state: State, params: Params, cfg: Config, images: Images | None = None):
+    """Thesis eq. (6), ρ_i = Σ_j m_j W̄(x_ij) including i itself and the wall images
+    (``density_sum``; a compiled loop under Config.pair_loop = "native"), the rest density on
+    free slots. [C]. ``images`` defaults to ``wall_images(state)``."""
     images = wall_images(state, cfg) if images is None else images
-    rho = rho + image_density(state.x, h, state.mass, state.nbr, images, cfg)
+    total = _density_sum_native if cfg.pair_loop == "native" else density_sum
+    rho = total(state.x, safe_support(state), state.mass, state.nbr, images, cfg)
     return jnp.where(state.alive, rho, rest_density(state, params))
 
 
@@ -120,23 +129,27 @@ class PairSide(NamedTuple):
     mass: jnp.ndarray
 
 
-def pair_side(state: State, rho, p, cfg: Config, padded: bool) -> PairSide:
-    """The PairSide of every slot; ``padded`` appends the inert padding row (index C)."""
+def pair_sides(x, v, h, rho, p, mass, cfg: Config) -> tuple[PairSide, PairSide]:
+    """(own, other): the PairSide of every slot, and the same with the inert padding row (index C)
+    appended. x, v [C, d]; h (``safe_support``), rho, p, mass [C]."""
     inv_rho = 1.0 / rho
-    fields = PairSide(
-        x=state.x,
-        v=state.v,
-        h=None if cfg.uniform_support else safe_support(state),
+    own = PairSide(
+        x=x,
+        v=v,
+        h=None if cfg.uniform_support else h,
         inv_rho=inv_rho,
         pp=p * inv_rho * inv_rho,
-        mass=state.mass,
+        mass=mass,
     )
-    if not padded:
-        return fields
     fills = PairSide(x=FAR, v=0.0, h=1.0, inv_rho=1.0, pp=0.0, mass=0.0)
-    return PairSide(
-        *[None if a is None else pad(a, f) for a, f in zip(fields, fills, strict=False)]
-    )
+    other = PairSide(*[None if a is None else pad(a, f) for a, f in zip(own, fills, strict=True)])
+    return own, other
+
+
+def pair_side(state: State, rho, p, cfg: Config, padded: bool) -> PairSide:
+    """The PairSide of every slot of ``state``; ``padded`` appends the padding row."""
+    sides = pair_sides(state.x, state.v, safe_support(state), rho, p, state.mass, cfg)
+    return sides[1] if padded else sides[0]
 
 
 def pressure_acceleration(g: Pair, pp_i, pp_j, m_j):
@@ -205,31 +218,38 @@ def pair_acceleration(o: PairSide, t: PairSide, params: Params, cfg: Config) -> 
     return cx[..., None] * g.x_ij + cv[..., None] * v_ij
 
 
+def water_acceleration_terms(x, v, h, rho, p, mass, params: Params, nbr, images: Images, cfg):
+    """[C, d] Σ_j ``pair_acceleration`` over the neighbors, the pressure of the wall images
+    (``boundary.image_pressure_acceleration``) and the walls' viscosity
+    (``boundary.wall_viscous_acceleration``). x, v [C, d]; h (``safe_support``), rho, p,
+    mass [C]; nbr [C, K]."""
+    own, other = pair_sides(x, v, h, rho, p, mass, cfg)
+    acc = pair_sum(
+        lambda o, t: pair_acceleration(o, t, params, cfg), nbr, own, other, cfg.pair_loop
+    )
+    acc = acc + image_pressure_acceleration(x, h, rho, p, mass, nbr, images, cfg, params.gravity)
+    return acc + wall_viscous_acceleration(
+        x, v, h, rho, params.water_density, params.artificial_viscosity, params.sound_speed, cfg
+    )
+
+
+_water_acceleration_terms_native = native.compiled(
+    water_acceleration_terms, native.acceleration, n_diff=7
+)
+
+
 def water_acceleration(
     state: State, rho, p, params: Params, cfg: Config, images: Images | None = None
 ) -> jnp.ndarray:
     """[C, d] acceleration of water particles from eqs. (4)–(5), artificial viscosity, surface
-    tension and the walls (their images' pressure, ``boundary.image_pressure_acceleration``, and
-    viscosity). Zero on non-water slots. ``images`` defaults to ``wall_images(state)``."""
-    water = state.kind == WATER
-    own = pair_side(state, rho, p, cfg, padded=False)
-    other = pair_side(state, rho, p, cfg, padded=True)
-    acc = pair_sum(
-        lambda o, t: pair_acceleration(o, t, params, cfg), state.nbr, own, other, cfg.pair_loop
-    )
-    h = safe_support(state)
+    tension and the walls (their images' pressure and viscosity): ``water_acceleration_terms``, a
+    compiled loop under Config.pair_loop = "native". Zero on non-water slots. ``images``
+    defaults to ``wall_images(state)``."""
     images = wall_images(state, cfg) if images is None else images
-    acc = acc + image_pressure_acceleration(
-        state.x, h, rho, p, state.mass, state.nbr, images, cfg, params.gravity
+    terms = (
+        _water_acceleration_terms_native if cfg.pair_loop == "native" else water_acceleration_terms
     )
-    acc = acc + wall_viscous_acceleration(
-        state.x,
-        state.v,
-        h,
-        rho,
-        params.water_density,
-        params.artificial_viscosity,
-        params.sound_speed,
-        cfg,
+    acc = terms(
+        state.x, state.v, safe_support(state), rho, p, state.mass, params, state.nbr, images, cfg
     )
-    return jnp.where(water[:, None], acc, 0.0)
+    return jnp.where((state.kind == WATER)[:, None], acc, 0.0)

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import native
 from .params import Config
 
 _BLOCK = 2048  # particles per block of the candidate test (bounds the memory of a rebuild)
@@ -57,9 +58,12 @@ def _ravel(c: jnp.ndarray, shape: tuple[int, ...]) -> jnp.ndarray:
 def build(x: jnp.ndarray, alive: jnp.ndarray, cfg: Config) -> NeighborBuild:
     """Neighbor lists of the alive particles: every alive j != i with |x_i − x_j| < search radius.
 
-    x [C, d], alive [C] bool. Free slots get empty lists and appear in no list.
+    x [C, d], alive [C] bool. Free slots get empty lists and appear in no list. Under
+    Config.pair_loop = "native" the same lists come from a compiled loop (``native.build``).
     """
     x = jax.lax.stop_gradient(x)
+    if native.applies(x, cfg):
+        return NeighborBuild(*native.build(x, alive, cfg))
     c_cap, k_cap, m_cap = x.shape[0], cfg.neighbor_capacity, cfg.cell_capacity
     shape = cfg.grid_shape
     n_cells = int(np.prod(shape))

@@ -65,6 +65,9 @@ def make_params(**values: float) -> Params:
     return Params(**{k: jnp.asarray(defaults[k], dtype=jnp.float32) for k in Params._fields})
 
 
+PAIR_LOOPS = ("native", "scan", "dense")
+
+
 @dataclasses.dataclass(frozen=True)
 class Config:
     """Static description of a simulation: sizes, box, time step, switches.
@@ -79,7 +82,10 @@ class Config:
     cell_capacity      particles one cell of the search grid may hold
     skin               Verlet skin [m]: lists are rebuilt once a particle moved more than skin/2
     gamma              Tait exponent (eq. 7)
-    pair_loop          "scan" (loop over neighbor slots) or "dense" (one [C, K] gather)
+    pair_loop          how the water pair sums and the neighbor build run: "native" (compiled
+                       parallel loops, ``native.py``; the JAX code's gradient), or in JAX:
+                       "scan" (a loop over neighbor slots) or "dense" (one [C, K] gather).
+                       Sand's pair terms are JAX code under each; "native" runs them as "scan"
     smooth_yield       relax the Mohr–Coulomb switch into a sigmoid (for gradients w.r.t. c, φ)
     wall_capacity      rows of wall images (``boundary.find_images``): one per particle near a
                        face, edge or corner; None allows every particle S of them (S = 3 in 2D,
@@ -100,7 +106,7 @@ class Config:
     cell_capacity: int = 32
     skin: float = 0.0
     gamma: float = 7.0
-    pair_loop: str = "scan"
+    pair_loop: str = "native"
     smooth_yield: bool = False
     uniform_support: bool = True
     wall_capacity: int | None = None
@@ -110,8 +116,10 @@ class Config:
             raise ValueError(f"Config.dim must be 2 or 3, got {self.dim}")
         if len(self.lower) != self.dim or len(self.upper) != self.dim:
             raise ValueError("Config.lower and Config.upper need one entry per dimension")
-        if self.pair_loop not in ("scan", "dense"):
-            raise ValueError(f"Config.pair_loop must be 'scan' or 'dense', got {self.pair_loop!r}")
+        if self.pair_loop not in PAIR_LOOPS:
+            raise ValueError(
+                f"Config.pair_loop must be one of {PAIR_LOOPS}, got {self.pair_loop!r}"
+            )
 
     @property
     def search_radius(self) -> float:

@@ -23,7 +23,7 @@ import numpy as np
 
 from . import kernels
 from .boundary import face_sets
-from .params import Config, Params, make_params
+from .params import PAIR_LOOPS, Config, Params, make_params
 from .state import SAND, WATER, State, empty_state
 from .step import stable_dt
 
@@ -47,7 +47,7 @@ _SECTIONS = {
     "time": ("duration", "frame_every", "dt", "damping"),
     "water": ("density", "viscosity", "artificial_viscosity", "surface_tension", "speed_of_sound"),
     "sand": ("density", "friction_angle", "cohesion", "smooth_yield", "yield_temperature"),
-    "neighbors": ("capacity", "cell_capacity", "skin", "wall_capacity"),
+    "neighbors": ("capacity", "cell_capacity", "skin", "wall_capacity", "pair_loop"),
     "output": ("formats", "preview"),
 }
 _SHAPES = {
@@ -238,6 +238,7 @@ def _build(data: dict, default_name: str) -> Scene:
     cell_capacity = nbr.integer("cell_capacity", None, positive=True)
     wall_capacity = nbr.integer("wall_capacity", None, positive=True)
     skin = nbr.number("skin", 0.3, nonnegative=True) * spacing
+    pair_loop = nbr.choice("pair_loop", PAIR_LOOPS, PAIR_LOOPS[0])
     formats = out.raw("formats", list(_FORMATS))
     if not isinstance(formats, list) or any(f not in _FORMATS for f in formats):
         raise out.fail("formats", f"must be a list drawn from {list(_FORMATS)}, got {formats!r}")
@@ -283,6 +284,7 @@ def _build(data: dict, default_name: str) -> Scene:
         upper=tuple(float(a) for a in upper),
         skin=skin,
         smooth_yield=smooth_yield,
+        pair_loop=pair_loop,
     )
     cfg = _search_sizes(cfg, neighbor_capacity, cell_capacity)
     cfg = cfg.replace(wall_capacity=wall_capacity or _wall_rows(cfg, x))

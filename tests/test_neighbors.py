@@ -23,8 +23,9 @@ def _cloud(dim, n, capacity, seed):
     return x, alive
 
 
+@pytest.mark.parametrize("pair_loop", ["native", "scan"])
 @pytest.mark.parametrize("dim,n,radius", [(2, 700, 0.06), (3, 900, 0.15), (3, 2500, 0.1)])
-def test_lists_equal_brute_force(dim, n, radius):
+def test_lists_equal_brute_force(dim, n, radius, pair_loop):
     capacity = n + 137
     x, alive = _cloud(dim, n, capacity, seed=dim + n)
     cfg = Config(
@@ -38,6 +39,7 @@ def test_lists_equal_brute_force(dim, n, radius):
         neighbor_capacity=160,
         cell_capacity=160,
         skin=radius * 0.2,
+        pair_loop=pair_loop,
     )
     b = build(jnp.asarray(x), jnp.asarray(alive), cfg)
     assert int(b.max_neighbors) <= cfg.neighbor_capacity

@@ -15,6 +15,13 @@ file runs in about four minutes on two CPU cores; the poured heaps of §4 need f
 that and run only with JAXSAND_SLOW=1. docs/validation/make_sand_plots.py runs the same cases,
 finer, and draws the figures; the helpers here (scene builders and observables) are shared with
 that script. Results and discussion: docs/validation/sand.md.
+
+The scenes run the pair sums in JAX (``[neighbors] pair_loop = "scan"``). At this resolution the
+collapse of a cohesionless column depends on the last bit of the initial densities: the lattice
+starts at exactly ρ0, where the sand pressure max(B((ρ/ρ0)^γ − 1), 0) switches on, and the
+compiled loops (``jaxsand.native``), which agree with the JAX sums to 2e-6 (tests/test_native.py),
+round about half an ulp higher. Over four starts jittered by 1e-3 Δx, the runout of the a = 0.5,
+φ = 30° column at 20 across is 0.69 ± 0.06 with the JAX sums and 0.49 ± 0.03 with the loops.
 """
 
 from __future__ import annotations
@@ -51,6 +58,7 @@ def sand_scene(upper, spacing, boxes, friction_angle=30.0, cohesion=0.0, sound_s
         "domain": {"dim": dim, "lower": [0.0] * dim, "upper": list(upper), "spacing": spacing},
         "time": {"duration": 1.0, "frame_every": 1.0},
         "sand": {"density": RHO_SAND, "friction_angle": friction_angle, "cohesion": cohesion},
+        "neighbors": {"pair_loop": "scan"},  # see the module docstring
         "body": [
             {"material": "sand", "shape": "box", "lower": list(lo), "upper": list(hi)}
             for lo, hi in boxes

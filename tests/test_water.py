@@ -145,7 +145,9 @@ def test_uniform_support_path_equals_the_shooting_gathering_average():
     a_u = fluid.water_acceleration(s, rho_u, p, params, cfg)
     a_g = fluid.water_acceleration(s, rho_u, p, params, general)
     np.testing.assert_allclose(np.asarray(a_u), np.asarray(a_g), rtol=1e-4, atol=1e-3)
-    # with unequal supports the pair terms stay antisymmetric: momentum is conserved
+    # with unequal supports the pair terms stay antisymmetric: momentum is conserved (the JAX
+    # terms, with the walls' share taken out; test_native checks the compiled loops against them)
+    general = general.replace(pair_loop="scan")
     h = s.h * (1.0 + 0.2 * jnp.sin(jnp.arange(s.h.shape[0])))
     s2 = s._replace(h=jnp.where(s.alive, h, 0.0), v=s.v + 0.1)
     a = fluid.water_acceleration(s2, rho_u, p, params, general)
