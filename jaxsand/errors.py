@@ -17,6 +17,7 @@ POOL_EXHAUSTED = 4
 NOT_FINITE = 8
 UNSTABLE_DT = 16
 IMAGE_OVERFLOW = 32
+SAND_LEFT_OUT = 64
 
 
 class SimulationError(RuntimeError):
@@ -91,6 +92,12 @@ def check(diag: Diagnostics, cfg, capacity: int | None = None, where: str = "") 
         msgs.append(
             f"the flow reached {speed:.3g} m/s, beyond what dt = {cfg.dt:g} s resolves (CFL); "
             "lower [time] dt or raise [water] speed_of_sound"
+        )
+    if flags & SAND_LEFT_OUT:
+        msgs.append(
+            "the state holds sand but its Config was built without the sand stage "
+            "(Config.sand = False, as load_scene sets for scenes without sand bodies); "
+            "build the Config with sand=True"
         )
     sizes = (
         (NEIGHBOR_OVERFLOW, diag.max_neighbors, "capacity", cfg.neighbor_capacity,

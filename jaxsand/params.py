@@ -93,6 +93,9 @@ class Config:
     uniform_support    every particle has the support ``support`` (no adaptive sampling): pair
                        terms then use one kernel of that constant radius, which equals the
                        shooting–gathering average and costs half as much
+    sand               the state may hold sand; False leaves the sand stage out of the compiled
+                       step (no process turns water into sand, so a scene without sand bodies
+                       never needs it)
     """
 
     dim: int
@@ -110,6 +113,7 @@ class Config:
     smooth_yield: bool = False
     uniform_support: bool = True
     wall_capacity: int | None = None
+    sand: bool = True
 
     def __post_init__(self):
         if self.dim not in (2, 3):

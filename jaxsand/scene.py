@@ -285,6 +285,7 @@ def _build(data: dict, default_name: str) -> Scene:
         skin=skin,
         smooth_yield=smooth_yield,
         pair_loop=pair_loop,
+        sand=bool(np.any(kind == SAND)),
     )
     cfg = _search_sizes(cfg, neighbor_capacity, cell_capacity)
     cfg = cfg.replace(wall_capacity=wall_capacity or _wall_rows(cfg, x))

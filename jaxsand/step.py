@@ -91,7 +91,7 @@ def step(state: State, params: Params, cfg: Config) -> tuple[State, Diagnostics]
     (flowing particles by symplectic Euler, rigid clusters by an exact rigid-body motion), so its
     positions and velocities are taken as they come and not integrated again. Each stage runs
     under a lax.cond on whether its material is present (one compilation per Config either way;
-    under vmap over states both branches run).
+    under vmap over states both branches run); Config.sand = False leaves the sand stage out.
     """
     state, need_k, need_m, rebuilt = refresh_neighbors(state, cfg)
     alive = state.alive
@@ -115,7 +115,10 @@ def step(state: State, params: Params, cfg: Config) -> tuple[State, Diagnostics]
         upd, sdiag = sand.sand_stage(s, rho, f_other, params, cfg, images=images)
         return upd.x, upd.v, sdiag
 
-    x_s, v_s, sdiag = jax.lax.cond(jnp.any(is_sand), with_sand, _no_sand, state)
+    if cfg.sand:
+        x_s, v_s, sdiag = jax.lax.cond(jnp.any(is_sand), with_sand, _no_sand, state)
+    else:
+        x_s, v_s, sdiag = _no_sand(state)
     x = jnp.where(is_sand[:, None], x_s, x)
     v = jnp.where(is_sand[:, None], v_s, v)
 
@@ -134,6 +137,7 @@ def step(state: State, params: Params, cfg: Config) -> tuple[State, Diagnostics]
         | jnp.where(finite, 0, errors.NOT_FINITE)
         | jnp.where(unstable, errors.UNSTABLE_DT, 0)
         | jnp.where(images.needed > cfg.image_rows, errors.IMAGE_OVERFLOW, 0)
+        | jnp.where(jnp.any(is_sand) & (not cfg.sand), errors.SAND_LEFT_OUT, 0)
     ).astype(jnp.int32)
     diag = Diagnostics(
         flags=flags,

@@ -168,3 +168,20 @@ def test_uniform_support_path_equals_the_shooting_gathering_average():
     total = jnp.sum(s2.mass[:, None] * internal, axis=0)
     scale = jnp.sum(s2.mass[:, None] * jnp.abs(internal), axis=0)
     assert np.all(np.abs(np.asarray(total)) < 1e-4 * np.asarray(scale))
+
+
+def test_a_water_only_config_leaves_the_sand_stage_out_and_says_so_if_sand_appears(tiny_dict):
+    from jaxsand import load_scene
+    from jaxsand.errors import SimulationError, check
+    from jaxsand.state import SAND
+
+    tiny_dict["body"] = tiny_dict["body"][:1]  # the water column only
+    scene = load_scene(tiny_dict)
+    assert scene.cfg.sand is False
+    s, diag = st.initialize_jit(scene.state, scene.params, scene.cfg)
+    s, diag = st.advance_jit(s, scene.params, scene.cfg, 3)
+    check(diag, scene.cfg)
+    sandy = s._replace(kind=s.kind.at[0].set(SAND))
+    _, diag = st.advance_jit(sandy, scene.params, scene.cfg, 1)
+    with pytest.raises(SimulationError, match="sand=True"):
+        check(diag, scene.cfg)
