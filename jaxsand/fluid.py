@@ -23,8 +23,6 @@ from .neighbors import FAR, pad, pair_sum
 from .params import Config, Params
 from .state import SAND, WATER, State
 
-_ETA2 = 0.01  # regulariser of 1/r² terms, in units of the smoothing length squared
-
 
 class Pair(NamedTuple):
     """Geometry of a pair, row-aligned: x_ij [.., d], r [..], kernel W̄ and gradient factor F̄."""
@@ -198,7 +196,7 @@ def pair_acceleration(o: PairSide, t: PairSide, params: Params, cfg: Config) -> 
     g = pair_geometry(o.x, t.x, o.h, t.h, cfg.dim, _uniform(cfg))
     v_ij = o.v - t.v
     vx = jnp.sum(v_ij * g.x_ij, axis=-1)
-    inv_r2 = 1.0 / (g.r2 + _ETA2 * (0.5 * g.h) ** 2)
+    inv_r2 = 1.0 / (g.r2 + kernels.ETA2 * (0.5 * g.h) ** 2)
     m_ref = params.water_density * cfg.spacing**cfg.dim
     cx = (
         pressure_acceleration(g, o.pp, t.pp, t.mass)

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 SIGMA = {2: 7.0 / np.pi, 3: 21.0 / (2.0 * np.pi)}
+ETA2 = 0.01  # regulariser of 1/r² terms, in units of the smoothing length h/2 squared
 
 
 def _shape(q):

@@ -34,7 +34,6 @@ _LOCK = threading.Lock()  # numba's thread pool serves one caller at a time
 # still propagates to the step's NaN check.
 _JIT = dict(cache=True, error_model="numpy", fastmath={"reassoc", "contract", "nsz"})
 _F = np.float32
-_ETA2 = 0.01  # regulariser of 1/r², as fluid._ETA2
 
 
 # --------------------------------------------------------------------------------------------
@@ -344,7 +343,7 @@ def _acceleration(
             vx = dv0 * dx0 + dv1 * dx1 + dv2 * dx2
             w, f, h_ij = _pair_kernel(np.sqrt(r2 + _F(1e-20)), kc, i, j, uniform)
             hs = half * h_ij
-            inv_r2 = _F(1.0) / (r2 + _F(_ETA2) * hs * hs)
+            inv_r2 = _F(1.0) / (r2 + _F(kernels.ETA2) * hs * hs)
             pi_ij = -alpha * c0 * hs * min(vx, zero) * inv_r2 * half * (inv_rho[i] + inv_rho[j])
             cx = (
                 -mass[j] * (pp[i] + pp[j]) * f  # eq. (4)
