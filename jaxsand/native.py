@@ -138,11 +138,13 @@ def _build(x, alive, lower, edge, shape, r2_max, k_cap, m_cap):
     for i in range(n):  # a stable counting sort: each cell's particles in slot order
         order[fill[cid[i]]] = i
         fill[cid[i]] += 1
+    xs = np.empty((n, 3), x.dtype)  # positions in cell order: a cell's candidates are contiguous
+    for t in numba.prange(n):
+        xs[t] = x[order[t]]
     nbr = np.full((n, k_cap), n, np.int32)
     n_nb = np.zeros(n, np.int64)
-    for i in numba.prange(n):
-        if not alive[i]:
-            continue
+    for u in numba.prange(start[n_cells]):  # the alive particles, in cell order
+        i = order[u]
         found = 0
         for d0 in range(-1, 2):  # the cells around i, in the order of neighbors.build
             c0 = coords[i, 0] + d0
@@ -153,14 +155,13 @@ def _build(x, alive, lower, edge, shape, r2_max, k_cap, m_cap):
                     if not (0 <= c0 < shape[0] and 0 <= c1 < shape[1] and 0 <= c2 < shape[2]):
                         continue
                     c = (c0 * shape[1] + c1) * shape[2] + c2
-                    for t in range(min(count[c], m_cap)):
-                        j = order[start[c] + t]
-                        dx0 = x[i, 0] - x[j, 0]
-                        dx1 = x[i, 1] - x[j, 1]
-                        dx2 = x[i, 2] - x[j, 2]
-                        if j != i and dx0 * dx0 + dx1 * dx1 + dx2 * dx2 < r2_max:
+                    for t in range(start[c], start[c] + min(count[c], m_cap)):
+                        dx0 = xs[u, 0] - xs[t, 0]
+                        dx1 = xs[u, 1] - xs[t, 1]
+                        dx2 = xs[u, 2] - xs[t, 2]
+                        if t != u and dx0 * dx0 + dx1 * dx1 + dx2 * dx2 < r2_max:
                             if found < k_cap:
-                                nbr[i, found] = j
+                                nbr[i, found] = order[t]
                             found += 1
         n_nb[i] = found
     return nbr, n_nb.max(), count[:n_cells].max()

@@ -93,6 +93,11 @@ MALFORMED = [
         _set("neighbors", {"wall_capacity": -5}),
         "[neighbors] wall_capacity must be > 0",
     ),
+    (
+        "pair loop",
+        _set("neighbors", {"pair_loop": "numba"}),
+        "[neighbors] pair_loop must be one of 'native', 'scan', 'dense', got 'numba'",
+    ),
     ("negative damping", _set("time.damping", -1.0), "[time] damping must be >= 0, got -1.0"),
     ("damping type", _set("time.damping", "0.1"), "[time] damping must be a number, got '0.1'"),
     (
