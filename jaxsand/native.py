@@ -116,6 +116,9 @@ def _mirror(flip_m, wall_m):
 
 @numba.njit(parallel=True, **_JIT)
 def _build(x, alive, lower, edge, shape, r2_max, k_cap, m_cap):
+    """Cell list by a stable counting sort, then every alive pair closer than the search radius
+    within the 27 cells around each particle. x [C, 3]; returns (nbr [C, K], max neighbors,
+    max cell occupancy)."""
     n = x.shape[0]
     n_cells = shape[0] * shape[1] * shape[2]
     coords = np.empty((n, 3), np.int64)
@@ -199,6 +202,8 @@ def build(x, alive, cfg):
 
 @numba.njit(**_JIT)
 def _find_images(x, alive, h, lower, upper, sets, rows):
+    """One row per (particle, set of faces) with the particle within the largest support of every
+    face of the set, in (particle, set) order. x [C, d]; returns (row, flip, wall, needed)."""
     n, dim = x.shape
     reach = _F(0.0)
     for i in range(n):
@@ -260,6 +265,7 @@ def find_images(x, alive, h, cfg, sets: np.ndarray):
 
 @numba.njit(parallel=True, **_JIT)
 def _density(x, mass, kc, nbr, row, flip, wall, uniform):
+    """Eq. (6) per particle over its list and itself, then the wall images row by row. [C]"""
     n = x.shape[0]
     rho = np.empty(n, _F)
     for i in numba.prange(n):
@@ -320,6 +326,8 @@ def density(x, h, mass, nbr, images, cfg):
 def _acceleration(
     x, v, h, rho, p, mass, kc, nbr, row, flip, wall, coef, lower, upper, tables, dim, uniform
 ):
+    """Eqs. (4)–(5), artificial viscosity and surface tension over each list, the images' pressure
+    row by row, and the walls' viscosity per particle. x, v [C, 3]; returns [C, 3]."""
     mu, alpha, c0, kappa, m_ref, gravity = coef[0], coef[1], coef[2], coef[3], coef[4], coef[5]
     n = x.shape[0]
     up = dim - 1
