@@ -100,14 +100,11 @@ def _list_length(nbr, i, n):
 
 
 @numba.njit(inline="always")
-def _mirror(flip_m, wall_m):
-    """(scale, offset) [3] each with R y = offset + scale · y (``boundary.reflect``)."""
-    s = np.empty(3, _F)
-    o = np.empty(3, _F)
-    for a in range(3):
-        s[a] = _F(-1.0) if flip_m[a] else _F(1.0)
-        o[a] = _F(2.0) * wall_m[a] if flip_m[a] else _F(0.0)
-    return s, o
+def _mirror(flip_m, wall_m, a):
+    """(scale, offset) on axis a with (R y)_a = offset + scale · y_a (``boundary.reflect``)."""
+    if flip_m[a]:
+        return _F(-1.0), _F(2.0) * wall_m[a]
+    return _F(1.0), _F(0.0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -285,13 +282,15 @@ def _density(x, mass, kc, nbr, row, flip, wall, uniform):
         i = row[m]
         if i >= n:
             continue
-        s, o = _mirror(flip[m], wall[m])
+        s0, o0 = _mirror(flip[m], wall[m], 0)
+        s1, o1 = _mirror(flip[m], wall[m], 1)
+        s2, o2 = _mirror(flip[m], wall[m], 2)
         total = _F(0.0)
         for k in range(-1, _list_length(nbr, i, n)):
             j = i if k < 0 else nbr[i, k]
-            dx0 = x[i, 0] - (o[0] + s[0] * x[j, 0])
-            dx1 = x[i, 1] - (o[1] + s[1] * x[j, 1])
-            dx2 = x[i, 2] - (o[2] + s[2] * x[j, 2])
+            dx0 = x[i, 0] - (o0 + s0 * x[j, 0])
+            dx1 = x[i, 1] - (o1 + s1 * x[j, 1])
+            dx2 = x[i, 2] - (o2 + s2 * x[j, 2])
             r = np.sqrt(dx0 * dx0 + dx1 * dx1 + dx2 * dx2 + _F(1e-20))
             w, _, _ = _pair_kernel(r, kc, i, j, uniform)
             total += mass[j] * w
@@ -369,17 +368,19 @@ def _acceleration(
         i = row[m]
         if i >= n:
             continue
-        s, o = _mirror(flip[m], wall[m])
+        s0, o0 = _mirror(flip[m], wall[m], 0)
+        s1, o1 = _mirror(flip[m], wall[m], 1)
+        s2, o2 = _mirror(flip[m], wall[m], 2)
         a0 = a1 = a2 = zero
         for k in range(-1, _list_length(nbr, i, n)):
             j = i if k < 0 else nbr[i, k]
-            dx0 = x[i, 0] - (o[0] + s[0] * x[j, 0])
-            dx1 = x[i, 1] - (o[1] + s[1] * x[j, 1])
-            dx2 = x[i, 2] - (o[2] + s[2] * x[j, 2])
+            dx0 = x[i, 0] - (o0 + s0 * x[j, 0])
+            dx1 = x[i, 1] - (o1 + s1 * x[j, 1])
+            dx2 = x[i, 2] - (o2 + s2 * x[j, 2])
             _, f, _ = _pair_kernel(
                 np.sqrt(dx0 * dx0 + dx1 * dx1 + dx2 * dx2 + _F(1e-20)), kc, i, j, uniform
             )
-            z_image = o[up] + s[up] * x[j, up]
+            z_image = (o1 + s1 * x[j, 1]) if up == 1 else (o2 + s2 * x[j, 2])
             p_image = max(p[j] + rho[j] * gravity * (x[j, up] - z_image), zero)  # Adami et al.
             c = -mass[j] * (pp[i] + p_image * inv_rho[j] * inv_rho[j]) * f
             a0 += c * dx0
