@@ -105,6 +105,7 @@ def simulate(scene: Scene, out_dir: str | Path | None = None, progress: bool = T
         "capacity": cfg.capacity,
         "dt": cfg.dt,
         "steps_per_frame": spf,
+        "pair_loop": cfg.pair_loop,
         "steps": 0,
         "frames": 0,
         "t": 0.0,

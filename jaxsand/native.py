@@ -13,7 +13,8 @@ step gives the JAX step's gradient, and ``jax.vmap`` runs the loop once per batc
 Forward-mode differentiation (``jax.jvp``) is not available through these passes.
 
 The loops are written for three dimensions (2D arrays are padded with a zero third coordinate)
-and in float32; float64 runs (``jax_enable_x64``) take the JAX code (``applies``).
+and in float32; float64 runs (``jax_enable_x64``) and runs on an accelerator take the JAX code
+(``applies``).
 """
 
 from __future__ import annotations
@@ -41,9 +42,10 @@ _F = np.float32
 
 
 def applies(x, cfg) -> bool:
-    """Whether the compiled loops serve arrays like x: Config.pair_loop is "native" and x is
-    float32 (float64 runs, under ``jax_enable_x64``, take the JAX code)."""
-    return cfg.pair_loop == "native" and x.dtype == _F
+    """Whether the compiled loops serve arrays like x: Config.pair_loop is "native", x is float32
+    (float64 runs, under ``jax_enable_x64``, take the JAX code) and JAX runs on the CPU (on an
+    accelerator the JAX code runs where the arrays are)."""
+    return cfg.pair_loop == "native" and x.dtype == _F and jax.default_backend() == "cpu"
 
 
 def _as3(a: np.ndarray, fill=0) -> np.ndarray:

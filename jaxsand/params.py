@@ -83,7 +83,8 @@ class Config:
     skin               Verlet skin [m]: lists are rebuilt once a particle moved more than skin/2
     gamma              Tait exponent (eq. 7)
     pair_loop          how the water pair sums and the neighbor build run: "native" (compiled
-                       parallel loops, ``native.py``; the JAX code's gradient), or in JAX:
+                       parallel loops on the CPU, ``native.py``; the JAX code's gradient; float64
+                       and accelerator runs take "scan"), or in JAX:
                        "scan" (a loop over neighbor slots) or "dense" (one [C, K] gather).
                        Sand's pair terms are JAX code under each; "native" runs them as "scan"
     smooth_yield       relax the Mohr–Coulomb switch into a sigmoid (for gradients w.r.t. c, φ)
