@@ -109,6 +109,15 @@ def _mirror(flip_m, wall_m, a):
     return _F(1.0), _F(0.0)
 
 
+@numba.njit(inline="always")
+def _mirrors(flip_m, wall_m):
+    """``_mirror`` on the three axes: (s0, o0, s1, o1, s2, o2)."""
+    s0, o0 = _mirror(flip_m, wall_m, 0)
+    s1, o1 = _mirror(flip_m, wall_m, 1)
+    s2, o2 = _mirror(flip_m, wall_m, 2)
+    return s0, o0, s1, o1, s2, o2
+
+
 # --------------------------------------------------------------------------------------------
 # Neighbor build (``neighbors.build``).
 
@@ -284,9 +293,7 @@ def _density(x, mass, kc, nbr, row, flip, wall, uniform):
         i = row[m]
         if i >= n:
             continue
-        s0, o0 = _mirror(flip[m], wall[m], 0)
-        s1, o1 = _mirror(flip[m], wall[m], 1)
-        s2, o2 = _mirror(flip[m], wall[m], 2)
+        s0, o0, s1, o1, s2, o2 = _mirrors(flip[m], wall[m])
         total = _F(0.0)
         for k in range(-1, _list_length(nbr, i, n)):
             j = i if k < 0 else nbr[i, k]
@@ -370,9 +377,7 @@ def _acceleration(
         i = row[m]
         if i >= n:
             continue
-        s0, o0 = _mirror(flip[m], wall[m], 0)
-        s1, o1 = _mirror(flip[m], wall[m], 1)
-        s2, o2 = _mirror(flip[m], wall[m], 2)
+        s0, o0, s1, o1, s2, o2 = _mirrors(flip[m], wall[m])
         a0 = a1 = a2 = zero
         for k in range(-1, _list_length(nbr, i, n)):
             j = i if k < 0 else nbr[i, k]
