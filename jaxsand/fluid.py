@@ -90,7 +90,7 @@ def density_sum(x, h, mass, nbr, images: Images, cfg: Config) -> jnp.ndarray:
     return rho + image_density(x, h, mass, nbr, images, cfg)
 
 
-_density_sum_native = native.compiled(density_sum, native.density, n_diff=3)
+_density_sum_compiled = native.compiled(density_sum, native.density, n_diff=3)
 
 
 def density_summation(state: State, params: Params, cfg: Config, images: Images | None = None):
@@ -98,8 +98,7 @@ def density_summation(state: State, params: Params, cfg: Config, images: Images 
     (``density_sum``; a compiled loop under Config.pair_loop = "native"), the rest density on
     free slots. [C]. ``images`` defaults to ``wall_images(state)``."""
     images = wall_images(state, cfg) if images is None else images
-    total = _density_sum_native if cfg.pair_loop == "native" else density_sum
-    rho = total(state.x, safe_support(state), state.mass, state.nbr, images, cfg)
+    rho = _density_sum_compiled(state.x, safe_support(state), state.mass, state.nbr, images, cfg)
     return jnp.where(state.alive, rho, rest_density(state, params))
 
 
@@ -231,7 +230,7 @@ def water_acceleration_terms(x, v, h, rho, p, mass, params: Params, nbr, images:
     )
 
 
-_water_acceleration_terms_native = native.compiled(
+_water_acceleration_terms_compiled = native.compiled(
     water_acceleration_terms, native.acceleration, n_diff=7
 )
 
@@ -244,10 +243,7 @@ def water_acceleration(
     compiled loop under Config.pair_loop = "native". Zero on non-water slots. ``images``
     defaults to ``wall_images(state)``."""
     images = wall_images(state, cfg) if images is None else images
-    terms = (
-        _water_acceleration_terms_native if cfg.pair_loop == "native" else water_acceleration_terms
-    )
-    acc = terms(
+    acc = _water_acceleration_terms_compiled(
         state.x, state.v, safe_support(state), rho, p, state.mass, params, state.nbr, images, cfg
     )
     return jnp.where((state.kind == WATER)[:, None], acc, 0.0)

@@ -59,14 +59,14 @@ def _as3(a: np.ndarray, fill=0) -> np.ndarray:
 def kernel_constants(h: np.ndarray, cfg) -> np.ndarray:
     """[C, 3] float32 per particle: 1/h, σ_d/h^d and −20 σ_d/h^(d+2), the factors of
     ``kernels.w_and_grad_factor``; Config.support on every slot under uniform_support."""
-    if cfg.uniform_support:
-        return np.tile(
-            kernel_constants(np.array([cfg.support]), cfg.replace(uniform_support=False)),
-            (len(h), 1),
-        )
-    h = np.where(np.asarray(h) > 0, h, 1.0).astype(np.float64)
-    c_w = SIGMA[cfg.dim] / h**cfg.dim
-    return np.stack([1.0 / h, c_w, -20.0 * c_w / h**2], axis=1).astype(_F)
+
+    def factors(h):
+        c_w = SIGMA[cfg.dim] / h**cfg.dim
+        return np.stack([1.0 / h, c_w, -20.0 * c_w / h**2], axis=1).astype(_F)
+
+    if cfg.uniform_support:  # one row, repeated
+        return np.tile(factors(np.array([cfg.support], np.float64)), (len(h), 1))
+    return factors(np.where(np.asarray(h) > 0, h, 1.0).astype(np.float64))
 
 
 @numba.njit(inline="always")
@@ -474,7 +474,8 @@ def compiled(reference, forward, n_diff: int):
     Both are called as f(*args, cfg): the first ``n_diff`` args are differentiable pytrees of
     float arrays, the others (neighbor lists, wall images) are not, and the static Config comes
     last. Returns f(*args, cfg) whose value is ``forward``'s and whose vjp is ``reference``'s;
-    on float64 inputs it is ``reference`` itself.
+    where the loops do not apply (``applies``: another pair loop, float64, an accelerator) it is
+    ``reference`` itself.
     """
 
     @functools.cache
