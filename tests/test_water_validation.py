@@ -1,4 +1,5 @@
-"""Water against external references (../shared/validation/REFERENCES.md §1–2)."""
+"""Water against external references (../shared/validation/REFERENCES.md §1–2); the dam-break
+data tables are in tests/data/ (see tests/data/README.md)."""
 
 from __future__ import annotations
 
@@ -13,14 +14,12 @@ from jaxsand import fluid, kernels, load_scene
 from jaxsand import step as st
 from jaxsand.fluid import tait_pressure
 
-VALIDATION = Path(__file__).resolve().parents[2] / "shared" / "validation"
+DATA = Path(__file__).resolve().parent / "data"
 
 
 def _reference(name: str) -> np.ndarray:
-    path = VALIDATION / name
-    if not path.exists():
-        pytest.skip(f"validation data {path} not present")
-    return np.loadtxt(path, delimiter=",", skiprows=1)
+    """A table of tests/data/ as [rows, columns] (the first line, the column names, skipped)."""
+    return np.loadtxt(DATA / name, delimiter=",", skiprows=1)
 
 
 def dam_break_scene(a: float, per_a: int) -> dict:

@@ -21,7 +21,7 @@ ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 from test_water_validation import (  # noqa: E402
-    VALIDATION,
+    DATA,
     _kernel_average,
     dam_break_front,
     settled_tank,
@@ -36,7 +36,7 @@ def dam_break() -> None:
         ("martin_moyce_n2_2.csv", "Martin & Moyce 1952, n² = 2", "o"),
         ("koshizuka_oka.csv", "Koshizuka & Oka 1996", "s"),
     ]:
-        ref = np.loadtxt(VALIDATION / name, delimiter=",", skiprows=1)
+        ref = np.loadtxt(DATA / name, delimiter=",", skiprows=1)
         ax.plot(ref[:, 0], ref[:, 1], marker, mfc="none", color="k", label=label)
     tt = np.linspace(1.0, 3.0, 50)
     for per_a, style in [(20, "-"), (40, "--")]:
@@ -49,7 +49,7 @@ def dam_break() -> None:
             label=f"jaxsand, a/Δx = {per_a} (max ρ/ρ0 − 1 = {comp:.3f})",
         )
         for name in ("martin_moyce_n2_2.csv", "koshizuka_oka.csv"):
-            ref = np.loadtxt(VALIDATION / name, delimiter=",", skiprows=1)
+            ref = np.loadtxt(DATA / name, delimiter=",", skiprows=1)
             sim = np.interp(tt, t, z)
             dev = sim / np.interp(tt, ref[:, 0], ref[:, 1]) - 1
             print(
@@ -59,13 +59,9 @@ def dam_break() -> None:
     ax.fill_between(
         tt,
         0.9
-        * np.interp(
-            tt, *np.loadtxt(VALIDATION / "martin_moyce_n2_2.csv", delimiter=",", skiprows=1).T
-        ),
+        * np.interp(tt, *np.loadtxt(DATA / "martin_moyce_n2_2.csv", delimiter=",", skiprows=1).T),
         1.1
-        * np.interp(
-            tt, *np.loadtxt(VALIDATION / "martin_moyce_n2_2.csv", delimiter=",", skiprows=1).T
-        ),
+        * np.interp(tt, *np.loadtxt(DATA / "martin_moyce_n2_2.csv", delimiter=",", skiprows=1).T),
         color="0.85",
         label="±10 % of Martin & Moyce",
     )
