@@ -13,8 +13,9 @@ code (../shared/validation/REFERENCES.md):
 The scenes are coarse 2D (20 particles across a column, cuts of 12 and 32 layers) so that the
 file runs in about four minutes on two CPU cores; the poured heaps of §4 need finer heaps than
 that and run only with JAXSAND_SLOW=1. docs/validation/make_sand_plots.py runs the same cases,
-finer, and draws the figures; the helpers here (scene builders and observables) are shared with
-that script. Results and discussion: docs/validation/sand.md.
+finer, and draws the figures; the scene builders here are shared with that script, and the
+observables (runout, height, flank angles) are fitting/observables.py's (tested on synthetic
+deposits in tests/test_observables.py). Results and discussion: docs/validation/sand.md.
 
 The scenes run the pair sums in JAX (``[neighbors] pair_loop = "scan"``). At this resolution the
 collapse of a cohesionless column depends on the last bit of the initial densities: the lattice
@@ -34,10 +35,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
+from fitting.observables import flank_angles, runout, top_height
 from jaxsand import load_scene
 from jaxsand import step as st
 from jaxsand.errors import check
@@ -97,59 +96,6 @@ def start(scene, damping: float = 0.0):
 def sand_positions(state: State) -> np.ndarray:
     """[n, d] float64 positions of the sand particles."""
     return np.asarray(state.x, np.float64)[np.asarray(state.kind) == SAND]
-
-
-# ---------------------------------------------------------------------------------------------
-# observables (numpy, on particle positions)
-# ---------------------------------------------------------------------------------------------
-
-
-def main_body(x: np.ndarray, spacing: float, link: float = 1.5) -> np.ndarray:
-    """The particles of the largest connected piece (neighbors closer than link · spacing): the
-    deposit without the few grains that saltated off it."""
-    pairs = cKDTree(x).query_pairs(link * spacing, output_type="ndarray")
-    n = len(x)
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, label = connected_components(graph, directed=False)
-    return x[label == np.bincount(label).argmax()]
-
-
-def runout(x: np.ndarray, spacing: float) -> float:
-    """L∞: the toe of the deposit measured from the back wall x = 0 (outer edge of the outermost
-    particle of the main body, i.e. + spacing/2 as for the column's L0)."""
-    return float(main_body(x, spacing)[:, 0].max() + 0.5 * spacing)
-
-
-def top_height(x: np.ndarray, spacing: float) -> float:
-    """Height of the deposit: the top edge of its highest particle."""
-    return float(main_body(x, spacing)[:, 1].max() + 0.5 * spacing)
-
-
-def surface_profile(x: np.ndarray, spacing: float, bin_width: float | None = None):
-    """Free-surface height per bin (top edge of the highest particle); (centres, heights)."""
-    w = spacing if bin_width is None else bin_width
-    lo = x[:, 0].min() - 0.5 * spacing
-    nb = int(math.ceil((x[:, 0].max() + 0.5 * spacing - lo) / w))
-    b = np.clip(((x[:, 0] - lo) / w).astype(int), 0, nb - 1)
-    h = np.zeros(nb)
-    np.maximum.at(h, b, x[:, 1] + 0.5 * spacing)
-    return lo + (np.arange(nb) + 0.5) * w, h
-
-
-def flank_angles(x: np.ndarray, spacing: float, axis: float, lo: float = 0.2, hi: float = 0.8):
-    """Slope angles (degrees) of the two flanks of a heap centred on x = axis: a line fitted to
-    the surface profile where it lies between lo and hi of the heap's height (REFERENCES.md §4:
-    the middle 60 % of the flank). Returns (left, right)."""
-    body = main_body(x, spacing)
-    out = []
-    for side in (-1.0, 1.0):
-        pts = body.copy()
-        pts[:, 0] = side * (pts[:, 0] - axis)
-        c, h = surface_profile(pts, spacing)
-        sel = (c > 0) & (h >= lo * h.max()) & (h <= hi * h.max())
-        slope = np.polyfit(c[sel], h[sel], 1)[0]
-        out.append(math.degrees(math.atan(-slope)))
-    return tuple(out)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -3,9 +3,10 @@
     python docs/validation/make_sand_plots.py [collapse] [repose] [cut] [rest]
 
 runs the named groups (all when none is named), writes docs/validation/sand_<group>.png and
-merges the measured numbers into docs/validation/sand_results.json. The scene builders and
-observables are the test file's, so the figures show exactly what the tests measure. On two CPU
-cores: collapse ≈ 15 min, repose ≈ 8 min, cut ≈ 6 min, rest ≈ 2 min.
+merges the measured numbers into docs/validation/sand_results.json. The scene builders are the
+test file's and its runs measure with the observables of fitting/observables.py, as the tests
+do, so the figures show exactly what the tests measure. On two CPU cores: collapse ≈ 15 min,
+repose ≈ 8 min, cut ≈ 6 min, rest ≈ 2 min.
 """
 
 from __future__ import annotations
