@@ -55,8 +55,10 @@ def collapse() -> None:
                 lo, hi = (l0 * (1 + b) for b in numbers["band"][str(aspect)])
                 ax.axvspan(lo, hi, color="tab:green", alpha=0.2, label="reference runout band")
                 ax.set_aspect("equal")
-                ax.set_title(f"a = {aspect}, φ = 30°, 40 particles across: "
-                             f"(L∞−L0)/L0 = {rel:.2f}, H∞/H0 = {height:.2f}")
+                ax.set_title(
+                    f"a = {aspect}, φ = 30°, 40 particles across: "
+                    f"(L∞−L0)/L0 = {rel:.2f}, H∞/H0 = {height:.2f}"
+                )
                 ax.legend(loc="upper right", fontsize=7)
     for phi in (25.0, 35.0):
         rel, height, _ = tv.column_collapse(0.5, phi, n_across=40, duration=1.2)
@@ -65,14 +67,23 @@ def collapse() -> None:
     ax = axes[2]
     for aspect, marker in ((0.5, "o"), (1.0, "s")):
         runs = [r for r in numbers["runs"] if r["a"] == aspect and r["phi"] == 30.0]
-        ax.plot([r["n"] for r in runs], [r["runout"] for r in runs], marker + "-",
-                label=f"a = {aspect}, φ = 30°")
+        ax.plot(
+            [r["n"] for r in runs],
+            [r["runout"] for r in runs],
+            marker + "-",
+            label=f"a = {aspect}, φ = 30°",
+        )
         lo, hi = numbers["band"][str(aspect)]
         ax.axhspan(lo, hi, alpha=0.12, color="tab:blue" if aspect == 0.5 else "tab:orange")
     runs = [r for r in numbers["runs"] if r["a"] == 0.5 and r["n"] == 40]
     for r in runs:
-        ax.annotate(f"φ={r['phi']:.0f}°: {r['runout']:.2f}", (40, r["runout"]), fontsize=7,
-                    xytext=(3, 0), textcoords="offset points")
+        ax.annotate(
+            f"φ={r['phi']:.0f}°: {r['runout']:.2f}",
+            (40, r["runout"]),
+            fontsize=7,
+            xytext=(3, 0),
+            textcoords="offset points",
+        )
     ax.set_xlabel("particles across the column")
     ax.set_ylabel("(L∞ − L0)/L0")
     ax.set_title("runout against resolution (bands: [0.85·1.2a, 1.15·1.8a])")
@@ -101,8 +112,10 @@ def repose() -> None:
             ax.plot(0.3 + side * xs, top - xs * math.tan(math.radians(phi)), "g--", lw=0.8)
         ax.set_aspect("equal")
         ax.set_ylim(0, top * 1.2)
-        ax.set_title(f"φ = {phi:.0f}°, c = {coh:.0f} Pa: β = {left:.1f}° / {right:.1f}° "
-                     "(dashed: slope φ)", fontsize=9)
+        ax.set_title(
+            f"φ = {phi:.0f}°, c = {coh:.0f} Pa: β = {left:.1f}° / {right:.1f}° (dashed: slope φ)",
+            fontsize=9,
+        )
     ax = axes[-1]
     dry = [r for r in numbers["runs"] if r["cohesion"] == 0.0]
     phis = np.array([r["phi"] for r in dry])
@@ -111,8 +124,13 @@ def repose() -> None:
     ax.plot(phis, [r["left"] for r in dry], "v", ms=4, label="left flank")
     ax.plot(phis, [r["right"] for r in dry], "^", ms=4, label="right flank")
     coh = [r for r in numbers["runs"] if r["cohesion"] > 0]
-    ax.plot([r["phi"] for r in coh], [r["beta"] for r in coh], "r*", ms=10,
-            label=f"c = {tv.COHESION_HEAP:.0f} Pa")
+    ax.plot(
+        [r["phi"] for r in coh],
+        [r["beta"] for r in coh],
+        "r*",
+        ms=10,
+        label=f"c = {tv.COHESION_HEAP:.0f} Pa",
+    )
     stop = np.degrees(np.arctan(np.sqrt(1.5) * np.sin(np.radians(phis))))
     ax.plot(phis, stop, "k:", label="infinite-slope stop angle of eq. (8)")
     ax.set_xlabel("φ [°]")
@@ -134,16 +152,21 @@ def cut() -> None:
         c = tv.critical_height_cohesion(phi, tv.CUT_HC_LAYERS * tv.CUT_SPACING)
         for col, frac in enumerate(fracs):
             face, anyp, drop, x0, x = tv.vertical_cut(phi, frac, 1.0)
-            numbers["runs"].append(dict(phi=phi, cohesion=c, fraction=frac, face=face,
-                                        any=anyp, drop=drop))
-            print(f"phi={phi} c={c:.0f} {frac} Hc: face {face:.2f} dx, top drop {drop:.2f} dx",
-                  flush=True)
+            numbers["runs"].append(
+                dict(phi=phi, cohesion=c, fraction=frac, face=face, any=anyp, drop=drop)
+            )
+            print(
+                f"phi={phi} c={c:.0f} {frac} Hc: face {face:.2f} dx, top drop {drop:.2f} dx",
+                flush=True,
+            )
             ax = axes[row, col]
             ax.scatter(x0[:, 0], x0[:, 1], s=1, c="0.8")
             ax.scatter(x[:, 0], x[:, 1], s=1, c="tab:brown")
             ax.set_aspect("equal")
-            ax.set_title(f"φ={phi:.0f}°, c={c:.0f} Pa, {frac} H_c after 1 s:\n"
-                         f"face moved {face:.2f} Δx", fontsize=8)
+            ax.set_title(
+                f"φ={phi:.0f}°, c={c:.0f} Pa, {frac} H_c after 1 s:\nface moved {face:.2f} Δx",
+                fontsize=8,
+            )
     fig.suptitle("vertical cut (grey: initial, brown: after 1 s); H_c = (4c/γ) tan(45°+φ/2)")
     fig.tight_layout()
     fig.savefig(HERE / "sand_cut.png", dpi=110)
@@ -175,12 +198,21 @@ def rest() -> None:
     ax.axhline(settled + 0.1, color="r", ls="--", lw=0.8, label="settled + 0.1 Δx")
     ax.set_xlabel("t [s]")
     ax.legend(fontsize=8)
-    ax.set_title(f"bed 40 × 10 at rest: settles by {settled:.3f} Δx, then moves "
-                 f"≤ {after:.4f} Δx in 2 s")
+    ax.set_title(
+        f"bed 40 × 10 at rest: settles by {settled:.3f} Δx, then moves ≤ {after:.4f} Δx in 2 s"
+    )
     fig.tight_layout()
     fig.savefig(HERE / "sand_rest.png", dpi=110)
-    save("rest", dict(settle=float(settled), after=float(after), n_rigid_last=rigid[-1],
-                      n=len(x_init), wall_s=time.time() - t0))
+    save(
+        "rest",
+        dict(
+            settle=float(settled),
+            after=float(after),
+            n_rigid_last=rigid[-1],
+            n=len(x_init),
+            wall_s=time.time() - t0,
+        ),
+    )
     print(f"bed: settle {settled:.3f} dx, then {after:.4f} dx", flush=True)
 
 
