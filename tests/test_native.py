@@ -5,11 +5,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import box_config, fill_state, lattice
 
 from jaxsand import boundary, fluid, neighbors
 from jaxsand import step as st
-from jaxsand.params import Config, make_params
-from jaxsand.state import SAND, WATER, empty_state
+from jaxsand.params import make_params
+from jaxsand.state import SAND, WATER
 
 
 def _case(dim: int, uniform: bool, seed: int = 0):
@@ -18,20 +19,19 @@ def _case(dim: int, uniform: bool, seed: int = 0):
     rng = np.random.default_rng(seed)
     dx = 0.05
     side = (14, 9) if dim == 2 else (8, 6, 5)
-    grid = np.stack(np.meshgrid(*[np.arange(n) for n in side], indexing="ij"), -1)
-    x = (grid.reshape(-1, dim) + 0.5) * dx + rng.normal(0, 0.08 * dx, (grid.size // dim, dim))
+    x = lattice(side, dx, centred=True)
+    x = x + rng.normal(0, 0.08 * dx, x.shape)
     n = len(x)
     cap = n + 40
     slots = rng.permutation(cap)[:n]
     support = 2.0 * dx
-    cfg = Config(
+    cfg = box_config(
         dim=dim,
+        upper=tuple(float(a) for a in np.array(side) * dx + dx),
         capacity=cap,
         spacing=dx,
         support=support,
         dt=1e-4,
-        lower=(0.0,) * dim,
-        upper=tuple(float(a) for a in np.array(side) * dx + dx),
         neighbor_capacity=80,
         cell_capacity=40,
         skin=0.3 * dx if uniform else 0.3 * dx + 0.3 * support,
@@ -39,17 +39,10 @@ def _case(dim: int, uniform: bool, seed: int = 0):
         pair_loop="native",
     )
     h = support * (1.0 if uniform else 1.0 + 0.3 * rng.uniform(-1.0, 1.0, n))
-    s = empty_state(cap, dim, cfg.neighbor_capacity)
     kind = np.where(rng.uniform(size=n) < 0.2, SAND, WATER)
-    s = s._replace(
-        x=s.x.at[slots].set(jnp.asarray(x, jnp.float32)),
-        v=s.v.at[slots].set(jnp.asarray(rng.normal(0, 0.3, (n, dim)), jnp.float32)),
-        kind=s.kind.at[slots].set(jnp.asarray(kind, jnp.int32)),
-        mass=s.mass.at[slots].set(
-            jnp.asarray(1000.0 * dx**dim * rng.uniform(0.9, 1.1, n), s.mass.dtype)
-        ),
-        h=s.h.at[slots].set(jnp.asarray(h, jnp.float32)),
-    )
+    v = rng.normal(0, 0.3, (n, dim))
+    mass = 1000.0 * dx**dim * rng.uniform(0.9, 1.1, n)
+    s = fill_state(x, cap, cfg.neighbor_capacity, kind=kind, mass=mass, h=h, v=v, slots=slots)
     s = st.refresh_neighbors(s, cfg.replace(pair_loop="scan"), force=True)[0]
     return s, cfg
 

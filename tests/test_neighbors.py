@@ -4,10 +4,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import box_config, fill_state
 
 from jaxsand import neighbors
 from jaxsand.errors import SimulationError, check
-from jaxsand.params import Config
 
 build = jax.jit(neighbors.build, static_argnames="cfg")
 
@@ -28,14 +28,13 @@ def _cloud(dim, n, capacity, seed):
 def test_lists_equal_brute_force(dim, n, radius, pair_loop):
     capacity = n + 137
     x, alive = _cloud(dim, n, capacity, seed=dim + n)
-    cfg = Config(
+    cfg = box_config(
         dim=dim,
+        upper=1.0,
         capacity=capacity,
         spacing=0.02,
         support=radius * 0.8,
         dt=1e-4,
-        lower=(0.0,) * dim,
-        upper=(1.0,) * dim,
         neighbor_capacity=160,
         cell_capacity=160,
         skin=radius * 0.2,
@@ -55,14 +54,13 @@ def test_lists_equal_brute_force(dim, n, radius, pair_loop):
 
 def test_overflow_is_reported_with_the_capacity_needed():
     x, alive = _cloud(2, 800, 900, seed=3)
-    cfg = Config(
+    cfg = box_config(
         dim=2,
+        upper=1.0,
         capacity=900,
         spacing=0.02,
         support=0.08,
         dt=1e-4,
-        lower=(0.0, 0.0),
-        upper=(1.0, 1.0),
         neighbor_capacity=4,
         cell_capacity=64,
         skin=0.0,
@@ -71,15 +69,11 @@ def test_overflow_is_reported_with_the_capacity_needed():
     need = int(b.max_neighbors)
     assert need > 4
     from jaxsand.params import make_params
-    from jaxsand.state import WATER, empty_state
+    from jaxsand.state import WATER
     from jaxsand.step import initialize
 
-    s = empty_state(900, 2, 4)
-    s = s._replace(
-        x=jnp.asarray(x),
-        kind=jnp.where(jnp.asarray(alive), WATER, 0),
-        mass=jnp.where(jnp.asarray(alive), 1.0, 0.0),
-        h=jnp.full(900, 0.08),
+    s = fill_state(
+        x, 900, 4, kind=np.where(alive, WATER, 0), mass=np.where(alive, 1.0, 0.0), h=0.08
     )
     _, diag = initialize(s, make_params(), cfg)
     with pytest.raises(SimulationError, match=f"capacity to at least {need}"):
@@ -91,14 +85,13 @@ def test_overflow_is_reported_with_the_capacity_needed():
 
 
 def test_skin_triggers_rebuild_only_past_half_the_skin():
-    cfg = Config(
+    cfg = box_config(
         dim=2,
+        upper=1.0,
         capacity=3,
         spacing=0.1,
         support=0.2,
         dt=1e-3,
-        lower=(0.0, 0.0),
-        upper=(1.0, 1.0),
         skin=0.04,
     )
     x_ref = jnp.zeros((3, 2))

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+from helpers import lattice
 
 from fitting.observables import flank_angles, main_body, runout, surface_profile, top_height
 
@@ -17,8 +18,7 @@ DX = 0.01
 def block(nx: int, ny: int, dx: float = DX, x0: float = 0.0, y0: float = 0.0) -> np.ndarray:
     """Centres [nx·ny, 2] of an nx × ny block of square cells of side dx whose lower left corner
     is (x0, y0): it spans [x0, x0 + nx·dx] × [y0, y0 + ny·dx]."""
-    i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
-    return np.stack([x0 + (i.ravel() + 0.5) * dx, y0 + (j.ravel() + 0.5) * dx], axis=-1)
+    return lattice((nx, ny), dx, origin=np.array([x0, y0]), centred=True)
 
 
 def heap(left: float, right: float, height: float, dx: float, axis: float) -> np.ndarray:
@@ -65,8 +65,7 @@ def test_main_body_is_the_largest_of_two_pieces():
 
 
 def test_main_body_in_three_dimensions():
-    i, j, k = np.meshgrid(np.arange(6), np.arange(5), np.arange(4), indexing="ij")
-    x = (np.stack([i.ravel(), j.ravel(), k.ravel()], axis=-1) + 0.5) * DX
+    x = lattice((6, 5, 4), DX, centred=True)
     body = main_body(np.vstack([x, [[1.0, 1.0, 1.0]]]), DX)
     np.testing.assert_array_equal(body, x)
 

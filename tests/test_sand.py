@@ -12,12 +12,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import box_config, fill_state, lattice
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from jaxsand import neighbors, sand
 from jaxsand.params import Config, Params, make_params
-from jaxsand.state import SAND, WATER, State, empty_state
+from jaxsand.state import SAND, WATER, State
 
 # module-level jit: compiled once per static configuration and shared by the tests
 _clusters = jax.jit(sand.rigid_clusters, static_argnames=("cfg",))
@@ -35,37 +36,20 @@ _build = jax.jit(neighbors.build, static_argnames=("cfg",))
 # ---------------------------------------------------------------------------------------------
 
 
-def lattice(shape, dx, origin=0.0):
-    """Points of a regular lattice, [prod(shape), d]."""
-    axes = [np.arange(n) for n in shape]
-    g = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(shape))
-    return g * dx + origin
-
-
 def make_state(x, cfg: Config, kind=None, v=None, mass=None, h=None, dtype=jnp.float32) -> State:
-    """A state holding the particles x [n, d] in the first n of cfg.capacity slots."""
+    """A state holding the particles x [n, d] in the first n of cfg.capacity slots (sand of
+    1600 kg/m³ at rest with the support cfg.support unless told otherwise), with its lists."""
     x = np.asarray(x, np.float64)
-    n, d = x.shape
-    c = cfg.capacity
-    s = empty_state(c, d, cfg.neighbor_capacity)
-    kind = np.full(n, SAND) if kind is None else np.asarray(kind)
-    v = np.zeros((n, d)) if v is None else np.asarray(v)
-    mass = np.full(n, 1600.0 * cfg.spacing**d) if mass is None else np.asarray(mass)
-    h = np.full(n, cfg.support) if h is None else np.asarray(h)
-
-    def put(leaf, val):
-        return leaf.astype(dtype).at[:n].set(jnp.asarray(val, dtype))
-
-    s = s._replace(
-        x=put(s.x, x),
-        v=put(s.v, v),
-        kind=s.kind.at[:n].set(jnp.asarray(kind, jnp.int32)),
-        mass=put(s.mass, mass),
-        rho=s.rho.astype(dtype),
-        h=put(s.h, h),
-        absorbed=s.absorbed.astype(dtype),
-        saturation=s.saturation.astype(dtype),
-        x_ref=s.x_ref.astype(dtype),
+    d = x.shape[1]
+    s = fill_state(
+        x,
+        cfg.capacity,
+        cfg.neighbor_capacity,
+        kind=SAND if kind is None else kind,
+        mass=1600.0 * cfg.spacing**d if mass is None else mass,
+        h=cfg.support if h is None else h,
+        v=v,
+        dtype=dtype,
     )
     b = _build(s.x, s.alive, cfg)
     assert int(b.max_neighbors) <= cfg.neighbor_capacity, "test neighbor capacity too small"
@@ -95,14 +79,13 @@ def test_clusters_match_scipy(dim, h):
     x = rng.uniform(0.0, 1.0, size=(n, dim))
     kind = np.where(rng.uniform(size=n) < 0.1, WATER, SAND)
     rigid_in = rng.uniform(size=c) < 0.75  # some water and free slots flagged too: must be ignored
-    cfg = Config(
+    cfg = box_config(
         dim=dim,
+        upper=1.0,
         capacity=c,
         spacing=0.5 * h,
         support=h,
         dt=1e-3,
-        lower=(0.0,) * dim,
-        upper=(1.0,) * dim,
         neighbor_capacity=32,
         cell_capacity=48,
     )
@@ -135,14 +118,13 @@ def test_clusters_match_scipy(dim, h):
 def test_clusters_long_chain_converges_in_few_rounds(order):
     n = 256
     dx = 0.01
-    cfg = Config(
+    cfg = box_config(
         dim=2,
+        upper=(3.0, 0.1),
         capacity=n,
         spacing=dx,
         support=1.5 * dx,
         dt=1e-3,
-        lower=(0.0, 0.0),
-        upper=(3.0, 0.1),
         neighbor_capacity=8,
         cell_capacity=8,
     )
@@ -176,14 +158,13 @@ def test_velocity_gradient_exact_for_linear_field(dim):
     b = rng.normal(size=dim)
     v = x @ a.T + b
     v[kind == WATER] = rng.normal(size=(np.sum(kind == WATER), dim)) * 50.0  # must not matter
-    cfg = Config(
+    cfg = box_config(
         dim=dim,
+        upper=2.0,
         capacity=n + 4,
         spacing=dx,
         support=2.0 * dx,
         dt=1e-3,
-        lower=(0.0,) * dim,
-        upper=(2.0,) * dim,
         neighbor_capacity=40,
         cell_capacity=40,
     )
@@ -278,14 +259,13 @@ def test_friction_dissipates_kinetic_energy():
     dx = 0.1
     x = lattice((12, 10), dx, origin=0.5)
     v = np.stack([np.sin(np.pi * (x[:, 1] - 0.5) / 0.9), np.zeros(len(x))], axis=-1)
-    cfg = Config(
+    cfg = box_config(
         dim=2,
+        upper=2.0,
         capacity=len(x),
         spacing=dx,
         support=2 * dx,
         dt=1e-3,
-        lower=(0.0, 0.0),
-        upper=(2.0, 2.0),
         neighbor_capacity=16,
         cell_capacity=16,
     )
@@ -512,14 +492,13 @@ def test_stress_divergence_conserves_momentum(dim):
     x = rng.uniform(0.0, 1.0, size=(n, dim))
     kind = np.where(rng.uniform(size=n) < 0.2, WATER, SAND)
     h = 0.15 if dim == 2 else 0.25
-    cfg = Config(
+    cfg = box_config(
         dim=dim,
+        upper=1.0,
         capacity=n + 6,
         spacing=h / 2,
         support=h,
         dt=1e-3,
-        lower=(0.0,) * dim,
-        upper=(1.0,) * dim,
         neighbor_capacity=96,
         cell_capacity=96,
     )
@@ -539,14 +518,13 @@ def test_stress_divergence_conserves_momentum(dim):
 # (9) wall friction
 # ---------------------------------------------------------------------------------------------
 
-WALL_CFG = Config(
+WALL_CFG = box_config(
     dim=2,
+    upper=1.0,
     capacity=4,
     spacing=0.01,
     support=0.02,
     dt=1e-4,
-    lower=(0.0, 0.0),
-    upper=(1.0, 1.0),
     neighbor_capacity=4,
     cell_capacity=4,
 )
@@ -596,14 +574,13 @@ def test_sliding_stops_at_coulomb_distance():
 # (10) the sand stage
 # ---------------------------------------------------------------------------------------------
 
-STAGE_CFG = Config(
+STAGE_CFG = box_config(
     dim=2,
+    upper=2.0,
     capacity=100,
     spacing=0.05,
     support=0.1,
     dt=2e-4,
-    lower=(0.0, 0.0),
-    upper=(2.0, 2.0),
     neighbor_capacity=24,
     cell_capacity=24,
 )
@@ -719,14 +696,13 @@ def test_sand_water_interface_conserves_momentum_through_the_step():
     from jaxsand import step as st
 
     dx = 0.02
-    cfg = Config(
+    cfg = box_config(
         dim=2,
+        upper=2.0,
         capacity=200,
         spacing=dx,
         support=3 * dx,
         dt=2e-4,
-        lower=(0.0, 0.0),
-        upper=(2.0, 2.0),
         neighbor_capacity=48,
         cell_capacity=32,
         skin=0.3 * dx,

@@ -6,32 +6,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import box_config, fill_state, lattice
 
 from jaxsand import boundary, fluid, kernels
 from jaxsand import step as st
-from jaxsand.params import Config, make_params
-from jaxsand.state import WATER, empty_state
-
-
-def _block(lower, upper, dx):
-    axes = [np.arange(lo + dx / 2, hi, dx) for lo, hi in zip(lower, upper, strict=False)]
-    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(lower))
+from jaxsand.params import make_params
+from jaxsand.state import WATER
 
 
 def _state(x, v, dx, support, capacity, k):
+    """Water particles x [n, d] with velocities v in a state of the given capacity, each of the
+    mass that gives ρ0 = 1000 kg/m³ by summation inside a lattice of spacing dx."""
     dim = x.shape[1]
     off = np.arange(-4, 5) * dx
     grid = np.stack(np.meshgrid(*[off] * dim), -1).reshape(-1, dim)
     wsum = float(jnp.sum(kernels.w(jnp.asarray(np.linalg.norm(grid, axis=1)), support, dim)))
-    n = len(x)
-    s = empty_state(capacity, dim, k)
-    return s._replace(
-        x=s.x.at[:n].set(x),
-        v=s.v.at[:n].set(v),
-        kind=s.kind.at[:n].set(WATER),
-        mass=s.mass.at[:n].set(1000.0 / wsum),
-        h=s.h.at[:n].set(support),
-    )
+    return fill_state(x, capacity, k, kind=WATER, mass=1000.0 / wsum, h=support, v=v)
 
 
 DX = 0.01
@@ -40,16 +30,15 @@ DX = 0.01
 @functools.cache
 def blob_case():
     """A 2D water blob with random velocities, away from the walls of a closed box."""
-    x = _block((0.3, 0.3), (0.5, 0.5), DX)
+    x = lattice((20, 20), DX, origin=0.3, centred=True)  # fills [0.3, 0.5]²
     v = np.random.default_rng(0).normal(0.0, 0.05, x.shape).astype(np.float32)
-    cfg = Config(
+    cfg = box_config(
         dim=2,
+        upper=0.8,
         capacity=len(x) + 20,
         spacing=DX,
         support=3 * DX,
         dt=1.5e-4,
-        lower=(0.0, 0.0),
-        upper=(0.8, 0.8),
         neighbor_capacity=48,
         cell_capacity=16,
         skin=0.3 * DX,
@@ -60,15 +49,14 @@ def blob_case():
 @functools.cache
 def collapse_case():
     """A small 2D water column collapsing in a closed box."""
-    x = _block((0.0, 0.0), (0.1, 0.15), DX)
-    cfg = Config(
+    x = lattice((10, 15), DX, centred=True)  # fills [0, 0.1] × [0, 0.15]
+    cfg = box_config(
         dim=2,
+        upper=(0.3, 0.2),
         capacity=len(x) + 10,
         spacing=DX,
         support=3 * DX,
         dt=2e-4,
-        lower=(0.0, 0.0),
-        upper=(0.3, 0.2),
         neighbor_capacity=48,
         cell_capacity=16,
         skin=0.3 * DX,
