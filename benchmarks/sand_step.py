@@ -8,12 +8,12 @@ of ``--chunk`` steps (neighbor rebuilds included as they fall) and print the med
 Then, on the same frozen sand state, one step of each material jitted alone (no rebuild), and the
 parts of the sand step, so that the ratio sand / water can be read with and without the rebuilds.
 
-    python benchmarks/sand_step.py                    # the default pair loop (compiled)
-    python benchmarks/sand_step.py --pair-loop scan   # both materials on the JAX pair sums
+    python benchmarks/sand_step.py                    # the default backend (compiled loops)
+    python benchmarks/sand_step.py --backend jax      # both materials on the JAX pair sums
     python benchmarks/sand_step.py --spacing 0.02     # ~3,400 particles, a quick look
 
-The compiled loops (``jaxsand.native``) cover the neighbor build, the densities, the wall images
-and the water forces; sand's own pair terms are JAX code under every pair loop.
+The compiled loops (``jaxsand.backends.compiled``) cover the neighbor build, the densities, the
+wall images and the water forces; sand's own pair terms are JAX code under every backend.
 """
 
 from __future__ import annotations
@@ -27,14 +27,15 @@ import jax.numpy as jnp
 import numpy as np
 from timing import develop, timed_chunks
 
-from jaxsand import fluid, load_scene, neighbors
-from jaxsand import sand as sd
-from jaxsand import step as st
-from jaxsand.params import PAIR_LOOPS
-from jaxsand.state import SAND, WATER
+from jaxsand import load_scene, pipeline
+from jaxsand.core.params import BACKENDS
+from jaxsand.core.state import SAND, WATER
+from jaxsand.physics import water
+from jaxsand.physics.sand import clusters, law, stage
+from jaxsand.sph import neighbors
 
 
-def column_scene(material: str, spacing: float, pair_loop: str) -> dict:
+def column_scene(material: str, spacing: float, backend: str) -> dict:
     return {
         "name": f"bench_{material}_column_3d",
         "domain": {
@@ -53,7 +54,7 @@ def column_scene(material: str, spacing: float, pair_loop: str) -> dict:
                 "upper": [0.3, 0.3, 0.33],
             }
         ],
-        "neighbors": {"pair_loop": pair_loop},
+        "neighbors": {"backend": backend},
         "output": {"formats": [], "preview": False},
     }
 
@@ -72,16 +73,17 @@ def timed(fn, *args, reps: int = 5) -> float:
 def rollout(material: str, spacing: float, warmup: int, chunk: int, chunks: int, loop: str):
     scene = load_scene(column_scene(material, spacing, loop))
     params = scene.params
-    state, cfg, compile_s = develop(scene, chunk, warmup)
-    state, ms, spread, diags = timed_chunks(state, params, cfg, chunk, chunks)
-    rebuilds = sum(int(d.rebuilds) for d in diags)
-    last = diags[-1]
+    sim, cfg, compile_s = develop(scene, chunk, warmup)
+    (state, nbrs), ms, spread, diags = timed_chunks(sim, params, cfg, chunk, chunks)
+    rebuilds = sum(int(d["neighbors"].rebuilds) for d in diags)
+    last = diags[-1]["sand"]
     return dict(
         scene=scene,
         cfg=cfg,
         state=state,
+        nbrs=nbrs,
         particles=int(np.sum(np.asarray(state.alive))),
-        K=cfg.neighbor_capacity,
+        K=cfg.neighbors.capacity,
         ms=ms,
         spread=spread,
         rebuild_every=chunk * chunks / max(rebuilds, 1),
@@ -97,11 +99,11 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=200)
     ap.add_argument("--chunk", type=int, default=20)
     ap.add_argument("--chunks", type=int, default=10)
-    ap.add_argument("--pair-loop", choices=PAIR_LOOPS, default="native")
+    ap.add_argument("--backend", choices=BACKENDS, default="numba")
     args = ap.parse_args()
-    print(f"jax {jax.__version__} on {jax.devices()[0].platform}, float32, {args.pair_loop}")
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform}, float32, {args.backend}")
     runs = {
-        m: rollout(m, args.spacing, args.warmup, args.chunk, args.chunks, args.pair_loop)
+        m: rollout(m, args.spacing, args.warmup, args.chunk, args.chunks, args.backend)
         for m in ("sand", "water")
     }
     s, w = runs["sand"], runs["water"]
@@ -118,26 +120,32 @@ def main() -> None:
     )
 
     # one step without rebuild on the same (developed) sand state, and its parts
-    scene, state, cfg = s["scene"], s["state"], s["cfg"]
+    scene, state, nbrs, cfg = s["scene"], s["state"], s["nbrs"], s["cfg"]
     params = scene.params
+    nbr = nbrs.nbr
     as_water = state._replace(kind=jnp.where(state.kind == SAND, WATER, state.kind))
-    step = jax.jit(lambda q: st.step(q, params, cfg))
+    step = jax.jit(lambda q: pipeline.step(q, nbrs, params, cfg))
     t_sand, t_water = timed(step, state), timed(step, as_water)
-    rho = fluid.density_summation(state, params, cfg)
-    p = sd.sand_pressure(rho, params, cfg)
-    f = st.sand_forces(state, rho, p, params, cfg)
+    images = water.wall_images(state, cfg)
+    rho = water.density(state, nbr, images, params, cfg)
+    p = law.sand_pressure(rho, params, cfg)
+    a_other = jnp.zeros_like(state.x).at[:, cfg.dim - 1].set(-params.gravity)
     rigid = state.kind == SAND
     sig = jnp.zeros(state.x.shape + (cfg.dim,), state.x.dtype)
     parts = {
-        "density summation (both)": lambda q: fluid.density_summation(q, params, cfg),
-        "water force pass (water)": lambda q: fluid.water_acceleration(q, rho, p, params, cfg),
-        "sand stage (sand)": lambda q: sd.sand_stage(q, rho, f, params, cfg),
-        "  pressure + confining pressure": lambda q: sd.pressure_acceleration(q, rho, p, cfg),
-        "  velocity gradient (eq. 9)": lambda q: sd.velocity_gradient(q, rho, cfg),
-        "  stress divergence (eqs. 19-20)": lambda q: sd.stress_divergence_acceleration(
-            q, rho, sig, cfg
+        "density summation (both)": lambda q: water.density(q, nbr, images, params, cfg),
+        "water force pass (water)": lambda q: water.water_acceleration(
+            q, nbr, images, rho, p, params, cfg
         ),
-        "  rigid clusters": lambda q: sd.rigid_clusters(q, rigid, cfg),
+        "sand stage (sand)": lambda q: stage.sand_forces(q, nbr, images, rho, a_other, params, cfg),
+        "  pressure + confining pressure": lambda q: stage.pressure_acceleration(
+            q, nbr, rho, p, cfg
+        ),
+        "  velocity gradient (eq. 9)": lambda q: stage.velocity_gradient(q, nbr, rho, cfg),
+        "  stress divergence (eqs. 19-20)": lambda q: stage.stress_divergence_acceleration(
+            q, nbr, rho, sig, cfg
+        ),
+        "  rigid clusters": lambda q: clusters.rigid_clusters(q, nbr, rigid, cfg),
         "neighbor rebuild (both)": lambda q: neighbors.build(q.x, q.alive, cfg),
     }
     print(

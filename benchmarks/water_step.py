@@ -7,7 +7,7 @@ the mean neighbors per particle, the rebuilds and the peak memory of the process
 
     python benchmarks/water_step.py                  # the 35k scene, compiled pair loops
     python benchmarks/water_step.py --scaling        # also ~4k, 16k and 64k particles
-    python benchmarks/water_step.py --compare scan   # and the 35k scene on the JAX pair sums
+    python benchmarks/water_step.py --compare jax    # and the 35k scene on the JAX pair sums
 
 The peak memory is read before the ``--compare`` run, so it is that of the first configuration.
 """
@@ -22,10 +22,10 @@ import numpy as np
 from timing import develop, timed_chunks
 
 from jaxsand import load_scene
-from jaxsand.params import PAIR_LOOPS
+from jaxsand.core.params import BACKENDS
 
 
-def dam_break_scene(spacing: float, support: float, pair_loop: str = "native") -> dict:
+def dam_break_scene(spacing: float, support: float, backend: str = "numba") -> dict:
     return {
         "name": "bench_dam_break_3d",
         "domain": {
@@ -45,25 +45,25 @@ def dam_break_scene(spacing: float, support: float, pair_loop: str = "native") -
                 "upper": [1.228, 1.0, 0.55],
             }
         ],
-        "neighbors": {"pair_loop": pair_loop},
+        "neighbors": {"backend": backend},
         "output": {"formats": [], "preview": False},
     }
 
 
 def measure(
-    spacing: float, support: float, warmup: int, chunk: int, chunks: int, pair_loop: str
+    spacing: float, support: float, warmup: int, chunk: int, chunks: int, backend: str
 ) -> dict:
-    scene = load_scene(dam_break_scene(spacing, support, pair_loop))
+    scene = load_scene(dam_break_scene(spacing, support, backend))
     params = scene.params
     n = int(np.sum(np.asarray(scene.state.alive)))
-    state, cfg, compile_s = develop(scene, chunk, warmup)
-    state, ms, spread, diags = timed_chunks(state, params, cfg, chunk, chunks)
-    rebuilds = sum(int(d.rebuilds) for d in diags)
-    nbr = np.asarray(state.nbr)[np.asarray(state.alive)]
+    sim, cfg, compile_s = develop(scene, chunk, warmup)
+    (state, nbrs), ms, spread, diags = timed_chunks(sim, params, cfg, chunk, chunks)
+    rebuilds = sum(int(d["neighbors"].rebuilds) for d in diags)
+    nbr = np.asarray(nbrs.nbr)[np.asarray(state.alive)]
     return {
         "particles": n,
         "capacity": cfg.capacity,
-        "K": cfg.neighbor_capacity,
+        "K": cfg.neighbors.capacity,
         "wall_rows": cfg.image_rows,
         "ms_per_step": ms,
         "ms_spread": spread,
@@ -82,8 +82,8 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=20)
     ap.add_argument("--chunks", type=int, default=10)
     ap.add_argument("--scaling", action="store_true", help="also run ~4k, 16k and 64k particles")
-    ap.add_argument("--pair-loop", choices=PAIR_LOOPS, default="native")
-    ap.add_argument("--compare", choices=PAIR_LOOPS, help="also time the 35k scene with this")
+    ap.add_argument("--backend", choices=BACKENDS, default="numba")
+    ap.add_argument("--compare", choices=BACKENDS, help="also time the 35k scene with this")
     args = ap.parse_args()
     spacings = [0.0268]
     if args.scaling:
@@ -94,11 +94,11 @@ def main() -> None:
         f"{args.support} spacings"
     )
     print(
-        "| pair loop | particles | ms/step (median) | min–max | µs/particle/step | neighbors | "
+        "| backend | particles | ms/step (median) | min–max | µs/particle/step | neighbors | "
         "rebuild every | wall-image rows | peak RSS MB |"
     )
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
-    runs = [(dx, args.pair_loop) for dx in spacings]
+    runs = [(dx, args.backend) for dx in spacings]
     if args.compare:
         runs.append((0.0268, args.compare))
     medians = {}
@@ -114,8 +114,8 @@ def main() -> None:
         )
     if args.compare:
         n = max(p for p, loop in medians if loop == args.compare)
-        ratio = medians[(n, args.compare)] / medians[(n, args.pair_loop)]
-        print(f"\n{args.compare} / {args.pair_loop} at {n} particles: {ratio:.2f}x")
+        ratio = medians[(n, args.compare)] / medians[(n, args.backend)]
+        print(f"\n{args.compare} / {args.backend} at {n} particles: {ratio:.2f}x")
 
 
 if __name__ == "__main__":

@@ -49,6 +49,15 @@ def runout(x: np.ndarray, spacing: float) -> float:
     return float(main_body(x, spacing)[:, 0].max() + 0.5 * spacing)
 
 
+def mean_distance(x: np.ndarray) -> float:
+    """The mean distance [m] of the deposit's particles from the back wall x = 0: the x of its
+    centroid (particles of equal mass), a runout averaged over the whole deposit. Unlike
+    ``runout`` it does not hinge on the few particles at the toe, whose position after a
+    cohesionless collapse changes by tenths of L0 with the last bit of the initial state.
+    ``x``: [n, 2] positions."""
+    return float(np.mean(x[:, 0]))
+
+
 def top_height(x: np.ndarray, spacing: float) -> float:
     """H∞ [m]: the height of the deposit above the floor y = 0.
 

@@ -1,19 +1,20 @@
 """jaxsand: a differentiable, jit-compiled SPH simulator of water and sand.
 
 High level: ``load_scene`` (TOML or dict -> Scene) and ``simulate`` (run it, write frames).
-Pure functional core: ``jaxsand.step.step``, ``advance`` and ``rollout`` over a ``State`` with
-traced ``Params`` and a static ``Config``.
+Pure functional core: ``jaxsand.pipeline.step`` and ``jaxsand.rollout.advance`` / ``rollout``
+over a ``State`` and its neighbor list, with traced ``Params`` and a static ``Config``.
 """
 
-from . import step
+from . import pipeline, rollout
+from .core.errors import SimulationError
+from .core.params import Config, Params, make_params
+from .core.state import Frame, State
 from .driver import Result, simulate
-from .errors import SimulationError
-from .params import Config, Params
 from .scene import Scene, SceneError, load_scene
-from .state import State
 
 __all__ = [
     "Config",
+    "Frame",
     "Params",
     "Result",
     "Scene",
@@ -21,6 +22,8 @@ __all__ = [
     "SimulationError",
     "State",
     "load_scene",
+    "make_params",
+    "pipeline",
+    "rollout",
     "simulate",
-    "step",
 ]

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .core.errors import SimulationError
+from .core.state import FREE
 from .driver import simulate
-from .errors import SimulationError
 from .scene import DEFAULT_SCENE, SceneError, load_scene
-from .state import FREE
 
 
 def _parser() -> argparse.ArgumentParser:

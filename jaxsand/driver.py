@@ -1,12 +1,12 @@
 """Host driver: run a Scene frame by frame, check diagnostics between chunks, write outputs.
 
-Each frame is one jitted chunk ``jaxsand.step.advance`` of ``steps_per_frame`` steps. After each
-chunk the diagnostics flags are checked on the host (``jaxsand.errors.check``), and the finished
-frame is written to disk at once, so a run that fails later keeps every frame it finished;
-summary.json is written at the end, or with the error before it is re-raised. The one size a run
-grows by itself is the rows of wall images (``Config.wall_capacity``), which follow how much of
-the material is near the walls: a chunk that needed more is run again from its start with
-WALL_GROWTH times the rows it needed (one more compilation).
+Each frame is one jitted chunk ``jaxsand.rollout.advance`` of ``steps_per_frame`` steps. After
+each chunk the diagnostics flags are checked on the host (``jaxsand.core.errors.check``), and the
+finished frame is written to disk at once, so a run that fails later keeps every frame it
+finished; summary.json is written at the end, or with the error before it is re-raised. The one
+size a run grows by itself is the rows of wall images (``NeighborConfig.wall_capacity``), which
+follow how much of the material is near the walls: a chunk that needed more is run again from
+its start with WALL_GROWTH times the rows it needed (one more compilation).
 """
 
 from __future__ import annotations
@@ -21,13 +21,14 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from . import errors
-from .errors import Diagnostics
+from .core import errors
+from .core.diagnostics import Diagnostics, merge
+from .core.state import SAND, WATER, State
 from .io import FrameWriter, frame_from_state, write_json
+from .physics.water import IMAGE_OVERFLOW
 from .render import preview
+from .rollout import advance_jit, initialize_jit
 from .scene import Scene
-from .state import SAND, WATER, State
-from .step import advance_jit, initialize_jit
 
 WALL_GROWTH = 1.5  # a chunk that overflowed the wall images is rerun with this x the rows needed
 
@@ -58,24 +59,25 @@ def _diagnostics(diag: Diagnostics, scene: Scene, cfg, max_clusters: int) -> dic
     sand.cluster_rounds             most label-propagation rounds one step's cluster search took
     """
     d = jax.device_get(diag)
+    nb, dens, sd, health = d["neighbors"], d["densities"], d["sand"], d["boundaries"]
     has_sand = bool(np.any(np.asarray(scene.state.kind) == SAND))
     sand = {
-        "n_rigid": int(d.n_rigid),
-        "n_clusters": int(d.n_clusters),
-        "max_n_clusters": max(max_clusters, int(d.n_clusters)),
-        "cluster_rounds": int(d.cluster_rounds),
+        "n_rigid": int(sd.n_rigid),
+        "n_clusters": int(sd.n_clusters),
+        "max_n_clusters": max(max_clusters, int(sd.n_clusters)),
+        "cluster_rounds": int(sd.cluster_rounds),
     }
     return {
-        "max_neighbors": int(d.max_neighbors),
-        "neighbor_capacity": scene.cfg.neighbor_capacity,
-        "wall_images": int(d.wall_images),
+        "max_neighbors": int(nb.max_neighbors),
+        "neighbor_capacity": cfg.neighbors.capacity,
+        "wall_images": int(dens.wall_images),
         "wall_capacity": cfg.image_rows,
-        "max_occupancy": int(d.max_occupancy),
-        "cell_capacity": scene.cfg.cell_capacity,
-        "max_speed": float(d.max_speed),
-        "max_compression": float(d.max_compression),
-        "rebuilds": int(d.rebuilds),
-        "kinetic_energy": float(d.kinetic_energy),
+        "max_occupancy": int(nb.max_occupancy),
+        "cell_capacity": cfg.neighbors.cell_capacity,
+        "max_speed": float(health.max_speed),
+        "max_compression": float(dens.max_compression),
+        "rebuilds": int(nb.rebuilds),
+        "kinetic_energy": float(health.kinetic_energy),
         "sand": sand if has_sand else None,
     }
 
@@ -83,8 +85,8 @@ def _diagnostics(diag: Diagnostics, scene: Scene, cfg, max_clusters: int) -> dic
 def more_wall_rows(cfg, diag: Diagnostics):
     """cfg with WALL_GROWTH times the wall-image rows ``diag`` needed, at most the (2^d − 1) per
     slot that can never overflow."""
-    rows = math.ceil(WALL_GROWTH * int(diag.wall_images))
-    return cfg.replace(wall_capacity=min(rows, (2**cfg.dim - 1) * cfg.capacity))
+    rows = math.ceil(WALL_GROWTH * int(diag["densities"].wall_images))
+    return cfg.replace(neighbors={"wall_capacity": min(rows, (2**cfg.dim - 1) * cfg.capacity)})
 
 
 def simulate(scene: Scene, out_dir: str | Path | None = None, progress: bool = True) -> Result:
@@ -105,7 +107,7 @@ def simulate(scene: Scene, out_dir: str | Path | None = None, progress: bool = T
         "capacity": cfg.capacity,
         "dt": cfg.dt,
         "steps_per_frame": spf,
-        "pair_loop": cfg.pair_loop,
+        "backend": cfg.backend,
         "steps": 0,
         "frames": 0,
         "t": 0.0,
@@ -134,10 +136,10 @@ def simulate(scene: Scene, out_dir: str | Path | None = None, progress: bool = T
         return summary
 
     try:
-        state, total = initialize_jit(scene.state, params, cfg)
-        while int(total.flags) & errors.IMAGE_OVERFLOW:
+        state, nbrs, total = initialize_jit(scene.state, params, cfg)
+        while errors.raised(total) & IMAGE_OVERFLOW:
             cfg = more_wall_rows(cfg, total)
-            state, total = initialize_jit(scene.state, params, cfg)
+            state, nbrs, total = initialize_jit(scene.state, params, cfg)
         errors.check(total, cfg, where="initial state")
         frames.append(frame_from_state(state, 0.0))
         if writer is not None:
@@ -145,27 +147,27 @@ def simulate(scene: Scene, out_dir: str | Path | None = None, progress: bool = T
         if progress:
             print(f"compiling {spf} steps per frame ...", file=sys.stderr, flush=True)
         compile_start = time.perf_counter()
-        advance = advance_jit.lower(state, params, cfg, spf).compile()
+        advance = advance_jit.lower(state, nbrs, params, cfg, spf).compile()
         compile_s = time.perf_counter() - compile_start
         bar = tqdm(total=scene.n_frames * spf, unit="step", desc=scene.name, disable=not progress)
         with bar:
             for k in range(1, scene.n_frames + 1):
                 t = k * scene.frame_every
                 r0 = time.perf_counter()
-                start, recompile_s = state, 0.0
-                state, diag = jax.block_until_ready(advance(start, params))
-                while int(diag.flags) & errors.IMAGE_OVERFLOW:
+                start, recompile_s = (state, nbrs), 0.0
+                state, nbrs, diag = jax.block_until_ready(advance(*start, params))
+                while errors.raised(diag) & IMAGE_OVERFLOW:
                     cfg = more_wall_rows(cfg, diag)
                     bar.write(f"frame {k}: [neighbors] wall_capacity raised to {cfg.image_rows}")
                     c0 = time.perf_counter()
-                    advance = advance_jit.lower(start, params, cfg, spf).compile()
+                    advance = advance_jit.lower(*start, params, cfg, spf).compile()
                     recompile_s += time.perf_counter() - c0
-                    state, diag = jax.block_until_ready(advance(start, params))
+                    state, nbrs, diag = jax.block_until_ready(advance(*start, params))
                 compile_s += recompile_s
                 run_s += time.perf_counter() - r0 - recompile_s
                 summary["steps"] += spf
-                total = errors.merge(total, diag)
-                max_clusters = max(max_clusters, int(diag.n_clusters))
+                total = merge(total, diag)
+                max_clusters = max(max_clusters, int(diag["sand"].n_clusters))
                 errors.check(diag, cfg, where=f"frame {k}, t = {t:.4g} s")
                 frames.append(frame_from_state(state, t))
                 if writer is not None:

@@ -24,7 +24,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from .state import FREE, State
+from .core.state import FREE, State
 
 FIELDS = ("x", "v", "kind", "mass", "absorbed", "saturation")
 _VTK_TYPES = {

@@ -11,8 +11,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from .params import Config
-from .state import SAND, WATER
+from .core.params import Config
+from .core.state import SAND, WATER
 
 COLORS = {WATER: "#1f6fd1", SAND: "#d2b48c"}
 LABELS = {WATER: "water", SAND: "sand"}

@@ -21,11 +21,20 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from . import kernels
-from .boundary import face_sets
-from .params import PAIR_LOOPS, Config, Params, make_params
-from .state import SAND, WATER, State, empty_state
-from .step import stable_dt
+from .backends import resolve
+from .boundary.images import face_sets
+from .core.params import (
+    BACKENDS,
+    PAIR_SUMS,
+    Config,
+    NeighborConfig,
+    Params,
+    SandConfig,
+    make_params,
+)
+from .core.state import SAND, WATER, State, empty_state
+from .sph import kernels
+from .sph.timestep import stable_dt
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -47,7 +56,7 @@ _SECTIONS = {
     "time": ("duration", "frame_every", "dt", "damping"),
     "water": ("density", "viscosity", "artificial_viscosity", "surface_tension", "speed_of_sound"),
     "sand": ("density", "friction_angle", "cohesion", "smooth_yield", "yield_temperature"),
-    "neighbors": ("capacity", "cell_capacity", "skin", "wall_capacity", "pair_loop"),
+    "neighbors": ("capacity", "cell_capacity", "skin", "wall_capacity", "backend", "pair_sum"),
     "output": ("formats", "preview"),
 }
 _SHAPES = {
@@ -221,24 +230,25 @@ def _build(data: dict, default_name: str) -> Scene:
         raise snd.fail("friction_angle", f"must be in (0, 90) degrees, got {friction_deg:g}")
     smooth_yield = snd.boolean("smooth_yield", False)
     yield_temperature = snd.number("yield_temperature", None, positive=True)
-    params = dict(
-        gravity=GRAVITY,
-        water_density=rho_water,
+    water = dict(
+        density=rho_water,
         viscosity=viscosity,
         artificial_viscosity=wat.number("artificial_viscosity", 0.05, nonnegative=True),
         surface_tension=wat.number("surface_tension", 0.0, nonnegative=True),
-        sand_density=rho_sand,
+    )
+    sand = dict(
+        density=rho_sand,
         friction_angle=math.radians(friction_deg),
         cohesion=snd.number("cohesion", 0.0, nonnegative=True),
-        damping=damping,
     )
     if yield_temperature is not None:  # else the default of make_params
-        params["yield_temperature"] = yield_temperature
+        sand["yield_temperature"] = yield_temperature
     neighbor_capacity = nbr.integer("capacity", None, positive=True)
     cell_capacity = nbr.integer("cell_capacity", None, positive=True)
     wall_capacity = nbr.integer("wall_capacity", None, positive=True)
     skin = nbr.number("skin", 0.3, nonnegative=True) * spacing
-    pair_loop = nbr.choice("pair_loop", PAIR_LOOPS, PAIR_LOOPS[0])
+    backend = nbr.choice("backend", BACKENDS, BACKENDS[0])
+    pair_sum = nbr.choice("pair_sum", PAIR_SUMS, PAIR_SUMS[0])
     formats = out.raw("formats", list(_FORMATS))
     if not isinstance(formats, list) or any(f not in _FORMATS for f in formats):
         raise out.fail("formats", f"must be a list drawn from {list(_FORMATS)}, got {formats!r}")
@@ -282,16 +292,16 @@ def _build(data: dict, default_name: str) -> Scene:
         dt=frame_every / steps_per_frame,
         lower=tuple(float(a) for a in lower),
         upper=tuple(float(a) for a in upper),
-        skin=skin,
-        smooth_yield=smooth_yield,
-        pair_loop=pair_loop,
-        sand=bool(np.any(kind == SAND)),
+        backend=backend,
+        pair_sum=pair_sum,
+        neighbors=NeighborConfig(skin=skin),
+        sand=SandConfig(enabled=bool(np.any(kind == SAND)), smooth_yield=smooth_yield),
     )
-    cfg = _search_sizes(cfg, neighbor_capacity, cell_capacity)
-    cfg = cfg.replace(wall_capacity=wall_capacity or _wall_rows(cfg, x))
+    cfg = resolve(_search_sizes(cfg, neighbor_capacity, cell_capacity))
+    cfg = cfg.replace(neighbors={"wall_capacity": wall_capacity or _wall_rows(cfg, x)})
     rho0 = np.where(kind == SAND, rho_sand, rho_water)
     mass = rho0 / lattice_density(spacing, support, dim)
-    state = empty_state(capacity, dim, cfg.neighbor_capacity)
+    state = empty_state(capacity, dim)
     state = state._replace(
         x=state.x.at[:n].set(jnp.asarray(x, jnp.float32)),
         v=state.v.at[:n].set(jnp.asarray(v, jnp.float32)),
@@ -302,7 +312,7 @@ def _build(data: dict, default_name: str) -> Scene:
     )
     return Scene(
         cfg,
-        make_params(sound_speed=c0, **params),
+        make_params(gravity=GRAVITY, sound_speed=c0, damping=damping, water=water, sand=sand),
         state,
         duration,
         frame_every,
@@ -354,9 +364,9 @@ def _domain(dom: _Table):
 
 
 def _wall_rows(cfg: Config, x: np.ndarray) -> int:
-    """Default rows of wall images (``boundary.find_images``): WALL_HEADROOM x those of the initial
-    particles x [n, d], at least half the capacity, at most the (2^d − 1) per slot that can never
-    overflow."""
+    """Default rows of wall images (``boundary.images.find_images``): WALL_HEADROOM x those of the
+    initial particles x [n, d], at least half the capacity, at most the (2^d − 1) per slot that
+    can never overflow."""
     lower, upper = np.array(cfg.lower), np.array(cfg.upper)
     near = np.minimum(x - lower, upper - x) < cfg.support  # [n, d]
     sets = face_sets(cfg.dim)
@@ -382,7 +392,7 @@ def _search_sizes(cfg: Config, neighbor_capacity: int | None, cell_capacity: int
         lattice_max = int(np.prod(np.floor(edge + 1e-9) + 1))
         mean = float(np.prod(edge))
         cell_capacity = max(math.ceil(SIZE_HEADROOM * mean), lattice_max) + CELL_SLACK
-    return cfg.replace(neighbor_capacity=neighbor_capacity, cell_capacity=cell_capacity)
+    return cfg.replace(neighbors={"capacity": neighbor_capacity, "cell_capacity": cell_capacity})
 
 
 def lattice_density(spacing: float, support: float, dim: int) -> float:

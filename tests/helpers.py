@@ -6,8 +6,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsand.params import Config
-from jaxsand.state import State, empty_state
+from jaxsand.core.params import Config
+from jaxsand.core.state import State, empty_state
 
 
 def lattice(shape, dx: float, origin=0.0, centred: bool = False) -> np.ndarray:
@@ -22,7 +22,6 @@ def lattice(shape, dx: float, origin=0.0, centred: bool = False) -> np.ndarray:
 def fill_state(
     x,
     capacity: int,
-    neighbor_capacity: int,
     kind,
     mass,
     h,
@@ -30,14 +29,13 @@ def fill_state(
     slots=None,
     dtype=jnp.float32,
 ) -> State:
-    """``empty_state(capacity, d, neighbor_capacity)`` holding the particles x [n, d]: in its
-    first n slots, or in ``slots`` [n]. kind, mass and h (one value for all or one per particle)
-    and v [n, d] (zero when None) are set there; every float field has ``dtype``. The other slots
-    stay free and the neighbor lists empty."""
+    """``empty_state(capacity, d)`` holding the particles x [n, d]: in its first n slots, or in
+    ``slots`` [n]. kind, mass and h (one value for all or one per particle) and v [n, d] (zero
+    when None) are set there; every float field has ``dtype``. The other slots stay free."""
     x = np.asarray(x)
     n, d = x.shape
     at = np.s_[:n] if slots is None else slots
-    s = empty_state(capacity, d, neighbor_capacity)
+    s = empty_state(capacity, d)
 
     def put(leaf, val):
         return leaf.astype(dtype).at[at].set(jnp.asarray(val, dtype))
@@ -51,7 +49,6 @@ def fill_state(
         h=put(s.h, h),
         absorbed=s.absorbed.astype(dtype),
         saturation=s.saturation.astype(dtype),
-        x_ref=s.x_ref.astype(dtype),
     )
 
 
@@ -59,7 +56,7 @@ def box_config(
     dim: int, upper, capacity: int, spacing: float, support: float, dt: float, **options
 ) -> Config:
     """The Config of the box [0, upper]: ``upper`` one length (a square or a cube) or one per
-    axis; ``options`` the other fields of Config (neighbor_capacity, cell_capacity, skin, ...)."""
+    axis; ``options`` the other fields of Config (neighbors, backend, ...)."""
     upper = tuple(upper) if np.ndim(upper) else (upper,) * dim
     return Config(
         dim=dim,

@@ -6,8 +6,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsand import boundary, errors, fluid, kernels, load_scene, simulate
-from jaxsand import step as st
+from jaxsand import load_scene, simulate
+from jaxsand.core import errors
+from jaxsand.physics import water
+from jaxsand.physics.water import IMAGE_OVERFLOW
+from jaxsand.rollout import initialize_jit
+from jaxsand.sph import kernels
 
 
 def _box_scene(dim: int, jitter: float, wall_capacity: int | None = None):
@@ -28,8 +32,12 @@ def _box_scene(dim: int, jitter: float, wall_capacity: int | None = None):
     if jitter:
         noise = jitter * 0.02 * np.random.default_rng(1).uniform(-1, 1, s.x.shape)
         s = s._replace(x=jnp.where(s.alive[:, None], s.x + jnp.asarray(noise, s.x.dtype), 0.0))
-    s, diag = st.initialize_jit(s, sc.params, sc.cfg)
-    return sc, s, diag
+    s, nbrs, diag = initialize_jit(s, sc.params, sc.cfg)
+    return sc, s, nbrs, diag
+
+
+def _density(s, nbrs, sc):
+    return water.density(s, nbrs.nbr, water.wall_images(s, sc.cfg), sc.params, sc.cfg)
 
 
 def _brute_force_density(x, mass, h, lower, upper):
@@ -47,10 +55,10 @@ def _brute_force_density(x, mass, h, lower, upper):
 
 @pytest.mark.parametrize("dim", [2, 3])
 def test_image_density_equals_brute_force_mirrors(dim):
-    sc, s, diag = _box_scene(dim, jitter=0.3)
-    assert int(diag.flags) == 0
+    sc, s, nbrs, diag = _box_scene(dim, jitter=0.3)
+    assert errors.raised(diag) == 0
     a = np.asarray(s.alive)
-    rho = np.asarray(fluid.density_summation(s, sc.params, sc.cfg))[a]
+    rho = np.asarray(_density(s, nbrs, sc))[a]
     want = _brute_force_density(
         np.asarray(s.x, np.float64)[a],
         np.asarray(s.mass, np.float64)[a],
@@ -65,10 +73,10 @@ def test_image_density_equals_brute_force_mirrors(dim):
 def test_lattice_against_walls_has_rest_density(dim):
     """Mirrored, the lattice goes on behind the walls: ρ = ρ0 at faces, edges and corners too,
     so only the free surface (whose kernel is cut) departs from it."""
-    sc, s, _ = _box_scene(dim, jitter=0.0)
+    sc, s, nbrs, _ = _box_scene(dim, jitter=0.0)
     a = np.asarray(s.alive)
     x = np.asarray(s.x)[a]
-    rho = np.asarray(fluid.density_summation(s, sc.params, sc.cfg))[a]
+    rho = np.asarray(_density(s, nbrs, sc))[a]
     top = np.max(x[:, -1])
     side = np.max(x[:, 0])
     inside = (x[:, -1] < top - sc.cfg.support) & (x[:, 0] < side - sc.cfg.support)
@@ -77,13 +85,12 @@ def test_lattice_against_walls_has_rest_density(dim):
 
 
 def test_images_of_a_resting_particle_push_it_off_the_floor():
-    sc, s, _ = _box_scene(2, jitter=0.0)
-    rho = fluid.density_summation(s, sc.params, sc.cfg)
-    p = fluid.tait_pressure(rho * 1.01, 1000.0, sc.params.sound_speed, sc.cfg.gamma)
-    images = fluid.wall_images(s, sc.cfg)
-    acc = boundary.image_pressure_acceleration(
-        s.x, fluid.safe_support(s), rho, p, s.mass, s.nbr, images, sc.cfg, 0.0
-    )
+    sc, s, nbrs, _ = _box_scene(2, jitter=0.0)
+    images = water.wall_images(s, sc.cfg)
+    rho = water.density(s, nbrs.nbr, images, sc.params, sc.cfg)
+    p = water.tait_pressure(rho * 1.01, 1000.0, sc.params.sound_speed, sc.cfg.gamma)
+    params = sc.params._replace(gravity=jnp.float32(0.0))
+    acc = water.image_pressure_acceleration(s, nbrs.nbr, images, rho, p, s.mass, params, sc.cfg)
     x = np.asarray(s.x)
     floor = np.asarray(s.alive) & (x[:, 1] < 0.02) & (x[:, 0] > 0.06) & (x[:, 0] < 0.1)
     assert floor.sum() == 2
@@ -91,9 +98,9 @@ def test_images_of_a_resting_particle_push_it_off_the_floor():
 
 
 def test_image_overflow_is_reported_with_the_capacity_needed():
-    sc, s, diag = _box_scene(2, jitter=0.0, wall_capacity=8)
-    assert int(diag.flags) & errors.IMAGE_OVERFLOW
-    need = int(diag.wall_images)
+    sc, s, _, diag = _box_scene(2, jitter=0.0, wall_capacity=8)
+    assert errors.raised(diag) & IMAGE_OVERFLOW
+    need = int(diag["densities"].wall_images)
     assert need > 8
     with pytest.raises(errors.SimulationError, match=f"wall_capacity to at least {need}"):
         errors.check(diag, sc.cfg)
@@ -133,7 +140,7 @@ def test_simulate_grows_the_wall_rows_and_reruns_the_chunk():
     )
     want = simulate(scene, progress=False).frames
     for rows in (30, 40):  # too few from the start, and once the column slumps
-        small = scene._replace(cfg=scene.cfg.replace(wall_capacity=rows))
+        small = scene._replace(cfg=scene.cfg.replace(neighbors={"wall_capacity": rows}))
         result = simulate(small, progress=False)
         diag = result.summary["diagnostics"]
         assert rows < diag["wall_images"] <= diag["wall_capacity"]

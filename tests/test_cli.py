@@ -8,11 +8,12 @@ import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsand import driver, errors, load_scene
+from jaxsand import driver, load_scene
+from jaxsand import rollout as ro
+from jaxsand.core import errors
 from jaxsand.io import FIELDS, load_frame
 
 JAXSAND = str(Path(sys.executable).with_name("jaxsand"))
@@ -42,8 +43,10 @@ def test_run_writes_frames_vtk_summary_and_preview(tiny_toml, tmp_path):
         "wall_time_s",
         "ms_per_step",
         "diagnostics",
+        "backend",
         "error",
     } <= set(summary)
+    assert summary["backend"] == "numba"
     assert {
         "max_neighbors",
         "max_occupancy",
@@ -112,8 +115,8 @@ def test_summary_reports_rigid_sand_clusters(tmp_path):
 def test_summary_has_no_sand_diagnostics_without_sand(tiny_dict):
     tiny_dict["body"] = tiny_dict["body"][:1]  # the water column only
     scene = load_scene(tiny_dict)
-    zero = errors.Diagnostics(*[jnp.int32(0)] * len(errors.Diagnostics._fields))
-    assert driver._diagnostics(zero, scene, scene.cfg, 0)["sand"] is None
+    _, _, diag = ro.initialize_jit(scene.state, scene.params, scene.cfg)
+    assert driver._diagnostics(diag, scene, scene.cfg, 0)["sand"] is None
 
 
 def test_bad_scene_exits_1_with_the_message(tiny_toml, tmp_path):
@@ -142,7 +145,7 @@ def test_missing_scene_file_exits_1(tmp_path):
 
 
 def test_frames_finished_before_a_failure_stay_on_disk(tiny_toml, tmp_path, monkeypatch):
-    def check(diag, cfg, capacity=None, where=""):
+    def check(diag, cfg, where=""):
         if where.startswith("frame 2"):
             raise errors.SimulationError(f"simulation stopped ({where}): injected")
 

@@ -7,8 +7,8 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
+from jaxsand.core.state import empty_state
 from jaxsand.io import FIELDS, FrameWriter, frame_from_state, load_frame, write_npz, write_vtu
-from jaxsand.state import empty_state
 
 
 def _frame(n: int, dim: int, t: float = 0.125) -> dict:
@@ -60,7 +60,7 @@ def test_vtu_is_a_vertex_grid_with_padded_points(tmp_path):
 
 
 def test_frame_from_state_keeps_alive_rows():
-    s = empty_state(8, 2, 4)
+    s = empty_state(8, 2)
     idx = np.array([1, 4, 6])
     s = s._replace(
         kind=s.kind.at[idx].set(np.array([1, 2, 1])),

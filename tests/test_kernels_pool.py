@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsand import kernels
-from jaxsand.state import FREE, WATER, allocate, empty_state, place, release
+from jaxsand.core.state import FREE, WATER, allocate, empty_state, place, release
+from jaxsand.sph import kernels
 
 
 @pytest.mark.parametrize("dim", [2, 3])
@@ -24,7 +24,7 @@ def test_kernel_normalised_and_gradient_points_inward(dim):
 
 
 def test_allocate_never_writes_out_of_bounds_and_flags_exhaustion():
-    s = empty_state(8, 2, 4)
+    s = empty_state(8, 2)
     s = s._replace(kind=s.kind.at[:6].set(WATER))
     request = jnp.zeros(8, bool).at[jnp.array([0, 2, 5])].set(True)
     alloc = jax.jit(allocate, static_argnames="max_new")(s, request, max_new=3)
@@ -38,10 +38,9 @@ def test_allocate_never_writes_out_of_bounds_and_flags_exhaustion():
     assert not bool(ok.exhausted)
 
 
-def test_release_zeroes_fields_and_empties_lists():
-    s = empty_state(4, 3, 2)
-    s = s._replace(kind=s.kind.at[:].set(WATER), mass=s.mass.at[:].set(1.0), nbr=s.nbr.at[:].set(0))
+def test_release_zeroes_fields():
+    s = empty_state(4, 3)
+    s = s._replace(kind=s.kind.at[:].set(WATER), mass=s.mass.at[:].set(1.0))
     s = release(s, jnp.array([False, True, False, True]))
     assert np.asarray(s.kind).tolist() == [WATER, FREE, WATER, FREE]
     assert np.asarray(s.mass).tolist() == [1.0, 0.0, 1.0, 0.0]
-    assert np.asarray(s.nbr[1]).tolist() == [4, 4]

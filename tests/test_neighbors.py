@@ -6,8 +6,11 @@ import numpy as np
 import pytest
 from helpers import box_config, fill_state
 
-from jaxsand import neighbors
-from jaxsand.errors import SimulationError, check
+from jaxsand.core.errors import SimulationError, check
+from jaxsand.core.params import NeighborConfig, make_params
+from jaxsand.core.state import WATER
+from jaxsand.rollout import initialize
+from jaxsand.sph import neighbors
 
 build = jax.jit(neighbors.build, static_argnames="cfg")
 
@@ -23,9 +26,9 @@ def _cloud(dim, n, capacity, seed):
     return x, alive
 
 
-@pytest.mark.parametrize("pair_loop", ["native", "scan"])
+@pytest.mark.parametrize("backend", ["numba", "jax"])
 @pytest.mark.parametrize("dim,n,radius", [(2, 700, 0.06), (3, 900, 0.15), (3, 2500, 0.1)])
-def test_lists_equal_brute_force(dim, n, radius, pair_loop):
+def test_lists_equal_brute_force(dim, n, radius, backend):
     capacity = n + 137
     x, alive = _cloud(dim, n, capacity, seed=dim + n)
     cfg = box_config(
@@ -35,13 +38,11 @@ def test_lists_equal_brute_force(dim, n, radius, pair_loop):
         spacing=0.02,
         support=radius * 0.8,
         dt=1e-4,
-        neighbor_capacity=160,
-        cell_capacity=160,
-        skin=radius * 0.2,
-        pair_loop=pair_loop,
+        backend=backend,
+        neighbors=NeighborConfig(capacity=160, cell_capacity=160, skin=radius * 0.2),
     )
     b = build(jnp.asarray(x), jnp.asarray(alive), cfg)
-    assert int(b.max_neighbors) <= cfg.neighbor_capacity
+    assert int(b.max_neighbors) <= cfg.neighbors.capacity
     d2 = np.sum((x[:, None] - x[None]) ** 2, axis=-1)
     truth = (d2 < cfg.search_radius**2) & alive[:, None] & alive[None, :]
     np.fill_diagonal(truth, False)
@@ -61,25 +62,17 @@ def test_overflow_is_reported_with_the_capacity_needed():
         spacing=0.02,
         support=0.08,
         dt=1e-4,
-        neighbor_capacity=4,
-        cell_capacity=64,
-        skin=0.0,
+        neighbors=NeighborConfig(capacity=4, cell_capacity=64, skin=0.0),
     )
     b = build(jnp.asarray(x), jnp.asarray(alive), cfg)
     need = int(b.max_neighbors)
     assert need > 4
-    from jaxsand.params import make_params
-    from jaxsand.state import WATER
-    from jaxsand.step import initialize
-
-    s = fill_state(
-        x, 900, 4, kind=np.where(alive, WATER, 0), mass=np.where(alive, 1.0, 0.0), h=0.08
-    )
-    _, diag = initialize(s, make_params(), cfg)
+    s = fill_state(x, 900, kind=np.where(alive, WATER, 0), mass=np.where(alive, 1.0, 0.0), h=0.08)
+    _, _, diag = initialize(s, make_params(), cfg)
     with pytest.raises(SimulationError, match=f"capacity to at least {need}"):
         check(diag, cfg)
-    small_cells = cfg.replace(neighbor_capacity=64, cell_capacity=2)
-    _, diag = initialize(s._replace(nbr=jnp.full((900, 64), 900)), make_params(), small_cells)
+    small_cells = cfg.replace(neighbors={"capacity": 64, "cell_capacity": 2})
+    _, _, diag = initialize(s, make_params(), small_cells)
     with pytest.raises(SimulationError, match="cell_capacity to at least"):
         check(diag, small_cells)
 
@@ -92,7 +85,7 @@ def test_skin_triggers_rebuild_only_past_half_the_skin():
         spacing=0.1,
         support=0.2,
         dt=1e-3,
-        skin=0.04,
+        neighbors=NeighborConfig(skin=0.04),
     )
     x_ref = jnp.zeros((3, 2))
     alive = jnp.array([True, True, False])

@@ -10,7 +10,14 @@ import numpy as np
 import pytest
 from helpers import lattice
 
-from fitting.observables import flank_angles, main_body, runout, surface_profile, top_height
+from fitting.observables import (
+    flank_angles,
+    main_body,
+    mean_distance,
+    runout,
+    surface_profile,
+    top_height,
+)
 
 DX = 0.01
 
@@ -106,6 +113,17 @@ def test_runout_follows_a_toe_connected_to_the_body():
 def staircase(cells, x0=0.0, dx=DX):
     """Columns of cells[i] cells each, from the floor up, side by side; the first at x0."""
     return np.vstack([block(1, n, dx, x0=x0 + i * dx) for i, n in enumerate(cells) if n > 0])
+
+
+def test_mean_distance_of_a_rectangle_and_of_a_shifted_one():
+    """A block spanning [0, 0.2] has its centroid at 0.1; moving a quarter of it out to the toe
+    moves the centroid by a quarter of the shift."""
+    x = block(20, 10)
+    assert mean_distance(x) == pytest.approx(0.1, abs=1e-12)
+    moved = x.copy()
+    toe = x[:, 0] > 0.15
+    moved[toe, 0] += 0.1
+    assert mean_distance(moved) == pytest.approx(0.1 + 0.25 * 0.1, abs=1e-12)
 
 
 def test_surface_profile_of_a_staircase():

@@ -8,6 +8,8 @@ Coulomb's stopping distance v0²/(2 μ g).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,19 +18,45 @@ from helpers import box_config, fill_state, lattice
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from jaxsand import neighbors, sand
-from jaxsand.params import Config, Params, make_params
-from jaxsand.state import SAND, WATER, State
+from jaxsand import rollout as ro
+from jaxsand.boundary.friction import floor_friction
+from jaxsand.core.errors import raised
+from jaxsand.core.params import Config, NeighborConfig, Params, make_params
+from jaxsand.core.state import SAND, WATER
+from jaxsand.physics import motion, water
+from jaxsand.physics.sand import clusters, law, stage
+from jaxsand.physics.sand import rigid as rb
+from jaxsand.sph import neighbors
 
 # module-level jit: compiled once per static configuration and shared by the tests
-_clusters = jax.jit(sand.rigid_clusters, static_argnames=("cfg",))
-_grad_v = jax.jit(sand.velocity_gradient, static_argnames=("cfg",))
-_divergence = jax.jit(sand.stress_divergence_acceleration, static_argnames=("cfg",))
-_update = jax.jit(sand.rigid_body_update, static_argnames=("dim",))
-_motion = jax.jit(sand.rigid_body_motion, static_argnames=("dim",))
-_friction = jax.jit(sand.floor_friction, static_argnames=("cfg",))
-_stage = sand.sand_stage_jit
+_clusters = jax.jit(clusters.rigid_clusters, static_argnames=("cfg",))
+_grad_v = jax.jit(stage.velocity_gradient, static_argnames=("cfg",))
+_divergence = jax.jit(stage.stress_divergence_acceleration, static_argnames=("cfg",))
+_update = jax.jit(rb.rigid_body_update, static_argnames=("dim",))
+_motion = jax.jit(rb.rigid_body_motion, static_argnames=("dim",))
+_friction = jax.jit(floor_friction, static_argnames=("cfg",))
 _build = jax.jit(neighbors.build, static_argnames=("cfg",))
+
+
+class SandStep(NamedTuple):
+    x: jnp.ndarray
+    v: jnp.ndarray
+    rigid_weight: jnp.ndarray
+
+
+def sand_step(s, nbr, rho, force, params, cfg):
+    """One step of the sand alone: its stage (``stage.sand_forces``, with the accelerations
+    force/m of everything else) and the integration of the step (``motion.integrate``)."""
+    images = water.wall_images(s, cfg)
+    m = jnp.where(s.mass > 0, s.mass, 1.0)[:, None]
+    forces, report = stage.sand_forces(s, nbr, images, rho, force / m, params, cfg)
+    sand = (s.kind == SAND)[:, None]
+    rig = (forces.rigid_weight, forces.rigid, forces.labels)
+    x, v = motion.integrate(s.x, s.v, s.mass, forces.acceleration, cfg.dt, cfg.dim, rig)
+    return SandStep(jnp.where(sand, x, s.x), jnp.where(sand, v, s.v), forces.rigid_weight), report
+
+
+_stage = jax.jit(sand_step, static_argnames=("cfg",))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -36,15 +64,14 @@ _build = jax.jit(neighbors.build, static_argnames=("cfg",))
 # ---------------------------------------------------------------------------------------------
 
 
-def make_state(x, cfg: Config, kind=None, v=None, mass=None, h=None, dtype=jnp.float32) -> State:
-    """A state holding the particles x [n, d] in the first n of cfg.capacity slots (sand of
-    1600 kg/m³ at rest with the support cfg.support unless told otherwise), with its lists."""
+def make_state(x, cfg: Config, kind=None, v=None, mass=None, h=None, dtype=jnp.float32):
+    """(A state holding the particles x [n, d] in the first n of cfg.capacity slots (sand of
+    1600 kg/m³ at rest with the support cfg.support unless told otherwise), its neighbor list)."""
     x = np.asarray(x, np.float64)
     d = x.shape[1]
     s = fill_state(
         x,
         cfg.capacity,
-        cfg.neighbor_capacity,
         kind=SAND if kind is None else kind,
         mass=1600.0 * cfg.spacing**d if mass is None else mass,
         h=cfg.support if h is None else h,
@@ -52,14 +79,14 @@ def make_state(x, cfg: Config, kind=None, v=None, mass=None, h=None, dtype=jnp.f
         dtype=dtype,
     )
     b = _build(s.x, s.alive, cfg)
-    assert int(b.max_neighbors) <= cfg.neighbor_capacity, "test neighbor capacity too small"
-    assert int(b.max_occupancy) <= cfg.cell_capacity, "test cell capacity too small"
-    return s._replace(nbr=b.nbr, x_ref=s.x)
+    assert int(b.max_neighbors) <= cfg.neighbors.capacity, "test neighbor capacity too small"
+    assert int(b.max_occupancy) <= cfg.neighbors.cell_capacity, "test cell capacity too small"
+    return s, b.nbr
 
 
 def params64(**kw) -> Params:
     p = make_params(**kw)
-    return Params(*[jnp.asarray(np.float64(a), jnp.float64) for a in p])
+    return jax.tree.map(lambda a: jnp.asarray(np.float64(a), jnp.float64), p)
 
 
 def sym(rng, d):
@@ -86,11 +113,10 @@ def test_clusters_match_scipy(dim, h):
         spacing=0.5 * h,
         support=h,
         dt=1e-3,
-        neighbor_capacity=32,
-        cell_capacity=48,
+        neighbors=NeighborConfig(capacity=32, cell_capacity=48),
     )
-    s = make_state(x, cfg, kind=kind)
-    out = _clusters(s, jnp.asarray(rigid_in), cfg)
+    s, nbr = make_state(x, cfg, kind=kind)
+    out = _clusters(s, nbr, jnp.asarray(rigid_in), cfg)
     labels = np.asarray(out.labels)
 
     # brute-force graph over the rigid sand particles, connected components by scipy
@@ -125,14 +151,13 @@ def test_clusters_long_chain_converges_in_few_rounds(order):
         spacing=dx,
         support=1.5 * dx,
         dt=1e-3,
-        neighbor_capacity=8,
-        cell_capacity=8,
+        neighbors=NeighborConfig(capacity=8, cell_capacity=8),
     )
     pos = np.arange(n) if order == "reversed" else np.random.default_rng(3).permutation(n)
     slot_pos = (n - 1 - pos) if order == "reversed" else pos
     x = np.stack([0.05 + slot_pos * dx, np.full(n, 0.05)], axis=-1)
-    s = make_state(x, cfg)
-    out = _clusters(s, jnp.ones(n, bool), cfg)
+    s, nbr = make_state(x, cfg)
+    out = _clusters(s, nbr, jnp.ones(n, bool), cfg)
     assert np.all(np.asarray(out.labels) == 0)
     assert int(out.count) == 1
     # plain label propagation would need ~n = 256 rounds on the reversed chain
@@ -165,12 +190,11 @@ def test_velocity_gradient_exact_for_linear_field(dim):
         spacing=dx,
         support=2.0 * dx,
         dt=1e-3,
-        neighbor_capacity=40,
-        cell_capacity=40,
+        neighbors=NeighborConfig(capacity=40, cell_capacity=40),
     )
-    s = make_state(x, cfg, kind=kind, v=v)
+    s, nbr = make_state(x, cfg, kind=kind, v=v)
     rho = jnp.asarray(rng.uniform(1500.0, 1700.0, size=cfg.capacity), jnp.float32)
-    g = np.asarray(_grad_v(s, rho, cfg))
+    g = np.asarray(_grad_v(s, nbr, rho, cfg))
     assert np.all(np.isfinite(g))
     is_sand = np.zeros(cfg.capacity, bool)
     is_sand[: n + 1] = kind == SAND
@@ -195,7 +219,7 @@ def simple_shear(dim, rate):
 def test_frictional_stress_simple_shear(dim):
     phi, p, rate = np.deg2rad(33.0), 2500.0, 3.7
     d = simple_shear(dim, rate) + 0.4 * np.eye(dim)  # an isotropic part must not matter
-    s = np.asarray(sand.frictional_stress(jnp.asarray(d), jnp.asarray(p), jnp.asarray(phi), dim))
+    s = np.asarray(law.frictional_stress(jnp.asarray(d), jnp.asarray(p), jnp.asarray(phi), dim))
     assert abs(np.trace(s)) < 1e-9 * p
     # eq. (8) with sqrt(1/3) in 2D and 3D: ‖σ_f‖_F = sqrt(3) sin φ p
     np.testing.assert_allclose(np.linalg.norm(s), np.sqrt(3.0) * np.sin(phi) * p, rtol=1e-6)
@@ -204,7 +228,7 @@ def test_frictional_stress_simple_shear(dim):
     np.testing.assert_allclose(s[0, 1], np.sqrt(1.5) * np.sin(phi) * p, rtol=1e-6)
     np.testing.assert_allclose(s[0, 0], 0.0, atol=1e-6 * p)
     # rate independent: ten times the shear rate, the same stress
-    s10 = sand.frictional_stress(jnp.asarray(10 * d), jnp.asarray(p), jnp.asarray(phi), dim)
+    s10 = law.frictional_stress(jnp.asarray(10 * d), jnp.asarray(p), jnp.asarray(phi), dim)
     np.testing.assert_allclose(np.asarray(s10), s, rtol=1e-5, atol=1e-6 * p)
     # dissipative in the tension-positive convention: σ_f : D > 0
     assert np.sum(s * d) > 0
@@ -224,7 +248,7 @@ def test_yield_surface_is_the_frictional_stress_surface():
             p = rng.uniform(100.0, 3000.0)
             d = sym(rng, dim)
             sig_f = np.asarray(
-                sand.frictional_stress(
+                law.frictional_stress(
                     jnp.asarray(d), jnp.asarray(p + c / np.sin(phi)), jnp.asarray(phi), dim
                 ),
                 np.float64,
@@ -232,7 +256,7 @@ def test_yield_surface_is_the_frictional_stress_surface():
             for scale, rigid in ((0.999, True), (1.001, False)):
                 trial = scale * sig_f - p * np.eye(dim)
                 m = float(
-                    sand.mohr_coulomb_margin(jnp.asarray(trial), jnp.asarray(phi), jnp.asarray(c))
+                    law.mohr_coulomb_margin(jnp.asarray(trial), jnp.asarray(phi), jnp.asarray(c))
                 )
                 assert (m > 0) == rigid, (dim, scale, m)
 
@@ -241,16 +265,16 @@ def test_frictional_stress_nan_free_at_rest():
     phi = jnp.asarray(0.5)
     for dim in (2, 3):
         zero = jnp.zeros((dim, dim))
-        s = sand.frictional_stress(zero, jnp.asarray(1000.0), phi, dim)
+        s = law.frictional_stress(zero, jnp.asarray(1000.0), phi, dim)
         assert np.all(np.asarray(s) == 0.0)
         w = jnp.asarray(np.random.default_rng(0).normal(size=(dim, dim)))
 
         def f(d, p, ph, dim=dim, w=w):
-            return jnp.sum(w * sand.frictional_stress(d, p, ph, dim))
+            return jnp.sum(w * law.frictional_stress(d, p, ph, dim))
 
         grads = jax.grad(f, argnums=(0, 1, 2))(zero, jnp.asarray(1000.0), phi)
         assert all(np.all(np.isfinite(np.asarray(gr))) for gr in grads)
-        gm = jax.grad(lambda d: sand.mohr_coulomb_margin(d, phi, 10.0))(zero)
+        gm = jax.grad(lambda d: law.mohr_coulomb_margin(d, phi, 10.0))(zero)
         assert np.all(np.isfinite(np.asarray(gm)))
 
 
@@ -266,14 +290,13 @@ def test_friction_dissipates_kinetic_energy():
         spacing=dx,
         support=2 * dx,
         dt=1e-3,
-        neighbor_capacity=16,
-        cell_capacity=16,
+        neighbors=NeighborConfig(capacity=16, cell_capacity=16),
     )
-    s = make_state(x, cfg, v=v)
+    s, nbr = make_state(x, cfg, v=v)
     rho = jnp.full(cfg.capacity, 1600.0)
-    d_rate = sand.strain_rate(_grad_v(s, rho, cfg))
-    sig = sand.frictional_stress(d_rate, jnp.full(cfg.capacity, 3000.0), jnp.asarray(0.6), 2)
-    a = np.asarray(_divergence(s, rho, sig, cfg))
+    d_rate = law.strain_rate(_grad_v(s, nbr, rho, cfg))
+    sig = law.frictional_stress(d_rate, jnp.full(cfg.capacity, 3000.0), jnp.asarray(0.6), 2)
+    a = np.asarray(_divergence(s, nbr, rho, sig, cfg))
     power = np.sum(np.asarray(s.mass)[:, None] * np.asarray(s.v) * a)
     scale = np.sum(np.asarray(s.mass)[:, None] * np.abs(np.asarray(s.v) * a))
     assert power < -0.3 * scale
@@ -287,9 +310,9 @@ RHO, DX, DT = 1600.0, 0.01, 1e-4
 
 
 def margin(d, p, phi, c):
-    sig_r = sand.rigid_stress(jnp.asarray(d), jnp.asarray(RHO), DX, DT)
-    sig = sand.trial_stress(jnp.asarray(p), sig_r)
-    return float(sand.mohr_coulomb_margin(sig, jnp.asarray(phi), jnp.asarray(c)))
+    sig_r = law.rigid_stress(jnp.asarray(d), jnp.asarray(RHO), DX, DT)
+    sig = law.trial_stress(jnp.asarray(p), sig_r)
+    return float(law.mohr_coulomb_margin(sig, jnp.asarray(phi), jnp.asarray(c)))
 
 
 @pytest.mark.parametrize("dim", [2, 3])
@@ -317,9 +340,9 @@ def test_yield_rest_shear_and_cohesion_threshold(dim):
 def test_smooth_rigid_weight():
     t = 50.0
     m = jnp.asarray([-1e4, -t, 0.0, t, 1e4])
-    w = np.asarray(sand.rigid_weight(m, jnp.asarray(t), smooth=True))
+    w = np.asarray(law.rigid_weight(m, jnp.asarray(t), smooth=True))
     np.testing.assert_allclose(w, [0.0, 1 / (1 + np.e), 0.5, 1 / (1 + np.exp(-1)), 1.0], atol=1e-6)
-    hard = np.asarray(sand.rigid_weight(m, jnp.asarray(t), smooth=False))
+    hard = np.asarray(law.rigid_weight(m, jnp.asarray(t), smooth=False))
     assert np.array_equal(hard, [0, 0, 0, 1, 1])
 
 
@@ -444,9 +467,9 @@ def test_spinning_block_stays_rigid(dim, x64):
             def body(c, _):
                 x, v = c
                 if exact:
-                    mo = sand.rigid_body_motion(x, v, mj, f, labels, rigid, dt, dim)
+                    mo = rb.rigid_body_motion(x, v, mj, f, labels, rigid, dt, dim)
                     return (mo.x, mo.v), None
-                v = sand.rigid_body_update(x, v, mj, f, labels, rigid, dt, dim)
+                v = rb.rigid_body_update(x, v, mj, f, labels, rigid, dt, dim)
                 return (x + dt * v, v), None
 
             return jax.lax.scan(body, (x, v), None, length=steps)[0]
@@ -499,15 +522,14 @@ def test_stress_divergence_conserves_momentum(dim):
         spacing=h / 2,
         support=h,
         dt=1e-3,
-        neighbor_capacity=96,
-        cell_capacity=96,
+        neighbors=NeighborConfig(capacity=96, cell_capacity=96),
     )
-    s = make_state(
+    s, nbr = make_state(
         x, cfg, kind=kind, mass=rng.uniform(0.5, 2.0, size=n), h=rng.uniform(0.7, 1.0, size=n) * h
     )
     sig = jnp.asarray(np.stack([sym(rng, dim) * 1e3 for _ in range(cfg.capacity)]), jnp.float32)
     rho = jnp.asarray(rng.uniform(1400.0, 1800.0, size=cfg.capacity), jnp.float32)
-    a = np.asarray(_divergence(s, rho, sig, cfg), np.float64)
+    a = np.asarray(_divergence(s, nbr, rho, sig, cfg), np.float64)
     ma = np.asarray(s.mass, np.float64)[:, None] * a
     assert np.abs(ma.sum(0)).max() < 1e-5 * np.abs(ma).sum()
     assert np.all(a[n:] == 0) and np.all(a[:n][kind == WATER] == 0)
@@ -525,8 +547,7 @@ WALL_CFG = box_config(
     spacing=0.01,
     support=0.02,
     dt=1e-4,
-    neighbor_capacity=4,
-    cell_capacity=4,
+    neighbors=NeighborConfig(capacity=4, cell_capacity=4),
 )
 
 
@@ -581,8 +602,7 @@ STAGE_CFG = box_config(
     spacing=0.05,
     support=0.1,
     dt=2e-4,
-    neighbor_capacity=24,
-    cell_capacity=24,
+    neighbors=NeighborConfig(capacity=24, cell_capacity=24),
 )
 
 
@@ -590,25 +610,27 @@ def stage_block(v_fn, y0=0.5, rho_fn=None):
     cfg = STAGE_CFG
     x = lattice((10, 8), cfg.spacing, origin=0.0) + np.array([0.5, y0])
     v = v_fn(x)
-    s = make_state(x, cfg, v=v)
+    s, nbr = make_state(x, cfg, v=v)
     n = len(x)
     rho = np.full(cfg.capacity, 1600.0)
     top = x[:, 1].max()
     rho[:n] = (
         1600.0 * (1.001 + 0.002 * (top - x[:, 1]) / (top - y0)) if rho_fn is None else rho_fn(x)
     )
-    return s, jnp.asarray(rho, jnp.float32), n
+    return s, nbr, jnp.asarray(rho, jnp.float32), n
 
 
 def test_stage_block_at_rest_is_one_rigid_cluster():
     """A block at rest in free fall: gravity alone makes v* uniform, D* = 0, so with cohesion the
     block is one rigid cluster (eq. 10 at rest: m = sin φ p̄ + c > 0); either way it falls freely."""
     n_sand = 80
-    s, rho, n = stage_block(lambda x: np.zeros_like(x), rho_fn=lambda x: np.full(n_sand, 1600.0))
+    s, nbr, rho, n = stage_block(
+        lambda x: np.zeros_like(x), rho_fn=lambda x: np.full(n_sand, 1600.0)
+    )
     force = jnp.zeros((STAGE_CFG.capacity, 2)).at[:n, 1].set(-9.81 * s.mass[:n])
     for coh, n_rigid in ((20.0, n), (0.0, 0)):  # no pressure, no cohesion: no strength either
-        p = make_params(friction_angle=np.deg2rad(30.0), cohesion=coh)
-        upd, diag = _stage(s, rho, force, p, STAGE_CFG)
+        p = make_params(sand=dict(friction_angle=np.deg2rad(30.0), cohesion=coh))
+        upd, diag = _stage(s, nbr, rho, force, p, STAGE_CFG)
         assert int(diag.n_rigid) == n_rigid and int(diag.n_clusters) == min(n_rigid, 1)
         v = np.asarray(upd.v[:n], np.float64)
         np.testing.assert_allclose(v, np.tile([0.0, -9.81 * STAGE_CFG.dt], (n, 1)), atol=1e-7)
@@ -624,9 +646,9 @@ def test_stage_conserves_momentum_hard_mode():
         v[right] += rng.normal(size=(right.sum(), 2)) * 0.2
         return v
 
-    s, rho, n = stage_block(vel)
-    p = make_params(friction_angle=np.deg2rad(30.0), cohesion=50.0)
-    upd, diag = _stage(s, rho, jnp.zeros((STAGE_CFG.capacity, 2)), p, STAGE_CFG)
+    s, nbr, rho, n = stage_block(vel)
+    p = make_params(sand=dict(friction_angle=np.deg2rad(30.0), cohesion=50.0))
+    upd, diag = _stage(s, nbr, rho, jnp.zeros((STAGE_CFG.capacity, 2)), p, STAGE_CFG)
     assert 0 < int(diag.n_rigid) < n and int(diag.n_clusters) >= 1
     m = np.asarray(s.mass, np.float64)[:, None]
     p0 = (m * np.asarray(s.v, np.float64)).sum(0)
@@ -635,37 +657,51 @@ def test_stage_conserves_momentum_hard_mode():
     assert np.abs(np.asarray(upd.v) - np.asarray(s.v)).max() > 1e-3  # something happened
     # no recompilation for new parameter values
     size = _stage._cache_size()
-    _stage(s, rho, jnp.zeros((STAGE_CFG.capacity, 2)), make_params(cohesion=10.0), STAGE_CFG)
+    _stage(
+        s,
+        nbr,
+        rho,
+        jnp.zeros((STAGE_CFG.capacity, 2)),
+        make_params(sand=dict(cohesion=10.0)),
+        STAGE_CFG,
+    )
     assert _stage._cache_size() == size
 
 
 def test_stage_gradient_matches_finite_differences():
     with jax.enable_x64(True):
-        cfg = STAGE_CFG.replace(smooth_yield=True)
+        cfg = STAGE_CFG.replace(sand={"smooth_yield": True})
         rng = np.random.default_rng(11)
 
         def vel(x):
             return np.stack([0.05 * np.sin(5.0 * x[:, 1]), 0.01 * np.cos(4.0 * x[:, 0])], -1)
 
         x = lattice((10, 8), cfg.spacing) + np.array([0.5, 0.5 * cfg.spacing])  # on the floor
-        s = make_state(x, cfg, v=vel(x) + 0.01 * rng.normal(size=x.shape), dtype=jnp.float64)
+        s, nbr = make_state(x, cfg, v=vel(x) + 0.01 * rng.normal(size=x.shape), dtype=jnp.float64)
         n = len(x)
         rho = np.full(cfg.capacity, 1600.0)
         rho[:n] = 1600.0 * (1.0 + 0.004 * rng.uniform(0.2, 1.0, size=n))
         rho = jnp.asarray(rho)
         force = jnp.zeros((cfg.capacity, 2), jnp.float64).at[:n, 1].set(-9.81 * s.mass[:n])
-        base = params64(friction_angle=np.deg2rad(30.0), cohesion=2500.0, yield_temperature=1000.0)
+        base = params64(
+            sand=dict(friction_angle=np.deg2rad(30.0), cohesion=2500.0, yield_temperature=1000.0)
+        )
         u = jnp.asarray(rng.normal(size=(cfg.capacity, 2)))
 
         def loss(phi, coh):
-            upd, diag = sand.sand_stage(
-                s, rho, force, base._replace(friction_angle=phi, cohesion=coh), cfg
+            upd, diag = sand_step(
+                s,
+                nbr,
+                rho,
+                force,
+                base._replace(sand=base.sand._replace(friction_angle=phi, cohesion=coh)),
+                cfg,
             )
             value = jnp.sum(s.mass[:, None] * upd.v * u) + 1e2 * jnp.sum(upd.x * u)
             return value, (upd.rigid_weight, diag.n_rigid)
 
         vg = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))  # one compilation
-        phi0, c0 = base.friction_angle, base.cohesion
+        phi0, c0 = base.sand.friction_angle, base.sand.cohesion
         (_, (w, n_rigid)), grads = vg(phi0, c0)
         w = np.asarray(w[:n])
         assert 10 < int(n_rigid) < n - 10  # both regimes present
@@ -691,10 +727,8 @@ def test_stage_gradient_matches_finite_differences():
 
 def test_sand_water_interface_conserves_momentum_through_the_step():
     """A water blob thrown at a sand block, no gravity, walls far away: the pair forces between
-    the two (``water_force_on_sand`` is the reaction to what ``fluid.water_acceleration`` applies
+    the two (``water_force_on_sand`` is the reaction to what ``water.water_acceleration`` applies
     from sand) conserve the total momentum, and the sand is pushed."""
-    from jaxsand import step as st
-
     dx = 0.02
     cfg = box_config(
         dim=2,
@@ -703,9 +737,7 @@ def test_sand_water_interface_conserves_momentum_through_the_step():
         spacing=dx,
         support=3 * dx,
         dt=2e-4,
-        neighbor_capacity=48,
-        cell_capacity=32,
-        skin=0.3 * dx,
+        neighbors=NeighborConfig(capacity=48, cell_capacity=32, skin=0.3 * dx),
     )
     xs = lattice((8, 8), dx, origin=0.0) + np.array([1.0, 1.0])
     xw = lattice((6, 8), dx, origin=0.0) + np.array([1.0 - 6 * dx - 0.5 * dx, 1.0])
@@ -714,17 +746,16 @@ def test_sand_water_interface_conserves_momentum_through_the_step():
     v = np.zeros_like(x)
     v[len(xs) :, 0] = 1.5  # the water moves into the sand
     mass = np.where(kind == SAND, 1600.0, 1000.0) * dx**2
-    s = make_state(x, cfg, kind=kind, v=v, mass=mass)
+    s, _ = make_state(x, cfg, kind=kind, v=v, mass=mass)
     p = make_params(
         gravity=0.0,
         sound_speed=20.0,
-        friction_angle=np.deg2rad(30.0),
-        artificial_viscosity=0.1,
-        viscosity=0.01,
+        water=dict(artificial_viscosity=0.1, viscosity=0.01),
+        sand=dict(friction_angle=np.deg2rad(30.0)),
     )
-    s, _ = st.initialize_jit(s, p, cfg)
-    s1, diag = st.advance_jit(s, p, cfg, 300)
-    assert int(diag.flags) == 0
+    s, nbrs, _ = ro.initialize_jit(s, p, cfg)
+    s1, _, diag = ro.advance_jit(s, nbrs, p, cfg, 300)
+    assert raised(diag) == 0
     m = np.asarray(s.mass, np.float64)[:, None]
     p0 = (m * np.asarray(s.v, np.float64)).sum(0)
     p1 = (m * np.asarray(s1.v, np.float64)).sum(0)
@@ -745,9 +776,9 @@ def test_sliding_margin_is_the_infinite_slope_criterion():
         support = g * np.cos(beta) * normal
         a_rel = support + jnp.array([[0.0, -g]])  # gravity plus the support, cluster at rest
         rho = jnp.array([1600.0])
-        m = sand.sliding_margin(a_rel, support, rho, 0.005, phi, 0.0)
+        m = law.sliding_margin(a_rel, support, rho, 0.005, phi, 0.0)
         want = 1600.0 * 0.005 * g * (np.tan(phi) * np.cos(beta) - np.sin(beta))
         np.testing.assert_allclose(np.asarray(m), [want], rtol=1e-4)
         assert np.sign(float(m[0])) == sign
-        m_c = sand.sliding_margin(a_rel, support, rho, 0.005, phi, 25.0)
+        m_c = law.sliding_margin(a_rel, support, rho, 0.005, phi, 25.0)
         np.testing.assert_allclose(np.asarray(m_c - m), [25.0], rtol=1e-4)

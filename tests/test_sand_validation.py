@@ -1,7 +1,7 @@
-"""Sand through the full step (jaxsand.step) against external references.
+"""Sand through the full step (jaxsand.pipeline) against external references.
 
 Each test builds a scene through ``jaxsand.load_scene`` (a dict, as a user's TOML file would be),
-runs it with ``step.advance`` and compares a measured observable with a number from outside the
+runs it with ``rollout.advance`` and compares a measured observable with a number from outside the
 code (../shared/validation/REFERENCES.md):
 
   §3 granular column collapse (Lube et al. 2005; Lajeunesse et al. 2005): runout and final height,
@@ -17,12 +17,14 @@ finer, and draws the figures; the scene builders here are shared with that scrip
 observables (runout, height, flank angles) are fitting/observables.py's (tested on synthetic
 deposits in tests/test_observables.py). Results and discussion: docs/validation/sand.md.
 
-The scenes run the pair sums in JAX (``[neighbors] pair_loop = "scan"``). At this resolution the
+The scenes run the pair sums in JAX (``[neighbors] backend = "jax"``). At this resolution the
 collapse of a cohesionless column depends on the last bit of the initial densities: the lattice
 starts at exactly ρ0, where the sand pressure max(B((ρ/ρ0)^γ − 1), 0) switches on, and the
-compiled loops (``jaxsand.native``), which agree with the JAX sums to 2e-6 (tests/test_native.py),
-round about half an ulp higher. Over four starts jittered by 1e-3 Δx, the runout of the a = 0.5,
-φ = 30° column at 20 across is 0.69 ± 0.06 with the JAX sums and 0.49 ± 0.03 with the loops.
+compiled loops (``jaxsand.backends.compiled``), which agree with the JAX sums to 2e-6
+(tests/test_backends.py), round about half an ulp higher. Over four starts jittered by 1e-3 Δx,
+the runout of the a = 0.5, φ = 30° column at 20 across was 0.69 ± 0.06 with the JAX sums and
+0.49 ± 0.03 with the loops; the toe is that sensitive within the JAX code too
+(``test_runout_decreases_with_friction_angle``).
 """
 
 from __future__ import annotations
@@ -36,12 +38,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fitting.observables import flank_angles, runout, top_height
-from jaxsand import load_scene
-from jaxsand import step as st
-from jaxsand.errors import check
-from jaxsand.params import Params
-from jaxsand.state import FREE, SAND, State, release
+from fitting.observables import flank_angles, mean_distance, runout, top_height
+from jaxsand import load_scene, pipeline
+from jaxsand import rollout as ro
+from jaxsand.core.errors import check
+from jaxsand.core.params import Params
+from jaxsand.core.state import FREE, SAND, State, release
 
 G = 9.81
 RHO_SAND = 1600.0
@@ -57,7 +59,7 @@ def sand_scene(upper, spacing, boxes, friction_angle=30.0, cohesion=0.0, sound_s
         "domain": {"dim": dim, "lower": [0.0] * dim, "upper": list(upper), "spacing": spacing},
         "time": {"duration": 1.0, "frame_every": 1.0},
         "sand": {"density": RHO_SAND, "friction_angle": friction_angle, "cohesion": cohesion},
-        "neighbors": {"pair_loop": "scan"},  # see the module docstring
+        "neighbors": {"backend": "jax"},  # see the module docstring
         "body": [
             {"material": "sand", "shape": "box", "lower": list(lo), "upper": list(hi)}
             for lo, hi in boxes
@@ -69,28 +71,29 @@ def sand_scene(upper, spacing, boxes, friction_angle=30.0, cohesion=0.0, sound_s
 
 
 def advance(
-    state: State, params: Params, cfg, duration: float, chunk: float = 0.1, callback=None
-) -> State:
-    """Run ``duration`` seconds in jitted chunks, checking the diagnostics flags after each."""
+    state: State, nbrs, params: Params, cfg, duration: float, chunk: float = 0.1, callback=None
+):
+    """Run ``duration`` seconds in jitted chunks, checking the diagnostics flags after each;
+    returns (state, nbrs)."""
     n_total = max(1, round(duration / cfg.dt))
     n_chunk = max(1, min(n_total, round(chunk / cfg.dt)))
     done = 0
     while done < n_total:
         n = min(n_chunk, n_total - done)
-        state, diag = st.advance_jit(state, params, cfg, n)
+        state, nbrs, diag = ro.advance_jit(state, nbrs, params, cfg, n)
         check(diag, cfg, where=f"t = {(done + n) * cfg.dt:.3g} s")
         done += n
         if callback is not None:
             callback(done * cfg.dt, state, diag)
-    return state
+    return state, nbrs
 
 
 def start(scene, damping: float = 0.0):
-    """(initialized state, params with the given damping) of a scene."""
+    """(initialized state, its neighbor list, params with the given damping) of a scene."""
     params = scene.params._replace(damping=jnp.float32(damping))
-    state, diag = st.initialize_jit(scene.state, params, scene.cfg)
+    state, nbrs, diag = ro.initialize_jit(scene.state, params, scene.cfg)
     check(diag, scene.cfg, where="initial state")
-    return state, params
+    return state, nbrs, params
 
 
 def sand_positions(state: State) -> np.ndarray:
@@ -119,8 +122,8 @@ def column_collapse(
         [((0.0, 0.0), (l0, h0))],
         friction_angle=friction_angle,
     )
-    state, params = start(scene)
-    state = advance(state, params, scene.cfg, duration)
+    state, nbrs, params = start(scene)
+    state, _ = advance(state, nbrs, params, scene.cfg, duration)
     x = sand_positions(state)
     return (runout(x, dx) - l0) / l0, top_height(x, dx) / h0, x
 
@@ -138,8 +141,15 @@ def test_column_collapse_runout_and_height(aspect):
 
 
 def test_runout_decreases_with_friction_angle():
-    runs = [column_collapse(0.5, phi)[0] for phi in (25.0, 30.0, 35.0)]
-    assert runs[0] > runs[1] > runs[2], runs
+    """The deposit's mean distance from the back wall falls at each step of φ; the toe (the
+    runout of the column test) falls from 25° to 35°. The toe alone does not order the steps of
+    5°: with this model at 20 across it moves by up to 0.3 L0 between starts jittered by
+    1e-3 Δx (25°: 0.72, 1.01, 0.91; 30°: 0.74, 0.74, 0.53; 35°: 0.43, 0.63, 0.60), while the mean
+    distance moves by 2 mm against gaps of 4–10 mm (docs/model_notes.md)."""
+    runs = [column_collapse(0.5, phi) for phi in (25.0, 30.0, 35.0)]
+    means = [mean_distance(x) for _, _, x in runs]
+    assert means[0] > means[1] > means[2], means
+    assert runs[0][0] > runs[2][0], [r[0] for r in runs]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -185,9 +195,9 @@ def poured_heap(
     per = int(np.sum(np.asarray(full.kind) == SAND)) // n_batches
     waiting = np.zeros(cfg.capacity, bool)
     waiting[per : per * n_batches] = True
-    state, params = start(scene._replace(state=release(full, jnp.asarray(waiting))))
+    state, nbrs, params = start(scene._replace(state=release(full, jnp.asarray(waiting))))
     for k in range(1, n_batches):
-        state = advance(state, params, cfg, settle, chunk=settle)
+        state, nbrs = advance(state, nbrs, params, cfg, settle, chunk=settle)
         x = np.asarray(state.x)
         near = (np.asarray(state.kind) == SAND) & (np.abs(x[:, 0] - axis) < bw * spacing)
         crest = float(x[near, 1].max()) if near.any() else 0.0
@@ -200,7 +210,7 @@ def poured_heap(
             mass=state.mass.at[rows].set(full.mass[rows]),
             h=state.h.at[rows].set(full.h[rows]),
         )
-    state = advance(state, params, cfg, 2 * settle)
+    state, _ = advance(state, nbrs, params, cfg, 2 * settle)
     x = sand_positions(state)
     return flank_angles(x, spacing, axis), x
 
@@ -278,8 +288,8 @@ def vertical_cut(
     )
     x0 = np.asarray(scene.state.x, np.float64)[np.asarray(scene.state.kind) == SAND]
     face = x0[:, 0] > width - dx
-    state, params = start(scene)
-    state = advance(state, params, scene.cfg, duration)
+    state, nbrs, params = start(scene)
+    state, _ = advance(state, nbrs, params, scene.cfg, duration)
     x = sand_positions(state)
     disp = np.linalg.norm(x - x0, axis=1) / dx
     drop = (x0[:, 1].max() - x[:, 1].max()) / dx
@@ -320,7 +330,7 @@ def test_thrown_spinning_cohesive_block_stays_rigid(x64):
         scene = (
             scene._replace(state=_to64(scene.state), params=_to64(scene.params)) if x64 else scene
         )
-        state, params = start(scene)
+        state, nbrs, params = start(scene)
         sand = np.asarray(state.kind) == SAND
         x0 = np.asarray(state.x, np.float64)[sand]
         m = np.asarray(state.mass, np.float64)[sand]
@@ -331,13 +341,13 @@ def test_thrown_spinning_cohesive_block_stays_rigid(x64):
             v=state.v.at[np.flatnonzero(sand)].set(jnp.asarray(v0, state.v.dtype))
         )
         cfg = scene.cfg
-        step = jax.jit(lambda s: st.step(s, params, cfg))
+        step = jax.jit(lambda s, nb: pipeline.step(s, nb, params, cfg))
         n = round(duration / cfg.dt)
         rigid, clusters = [], []
         for _ in range(n):
-            state, diag = step(state)
-            rigid.append(int(diag.n_rigid))
-            clusters.append(int(diag.n_clusters))
+            state, nbrs, diag = step(state, nbrs)
+            rigid.append(int(diag["sand"].n_rigid))
+            clusters.append(int(diag["sand"].n_clusters))
         check(diag, cfg)
         x = sand_positions(state)
         v = np.asarray(state.v, np.float64)[sand]
@@ -374,18 +384,19 @@ def test_sand_bed_stays_at_rest():
     dx = 0.005
     width, depth = 40 * dx, 10 * dx
     scene = sand_scene((width, 2.0 * depth), dx, [((0.0, 0.0), (width, depth))])
-    state, params = start(scene)
+    state, nbrs, params = start(scene)
     x_init = sand_positions(state)
-    state = advance(state, params, scene.cfg, 0.2)
+    state, nbrs = advance(state, nbrs, params, scene.cfg, 0.2)
     x_settled = sand_positions(state)
     rigid = []
-    state = advance(
+    state, _ = advance(
         state,
+        nbrs,
         params,
         scene.cfg,
         2.0,
         chunk=0.25,
-        callback=lambda t, s, d: rigid.append(int(d.n_rigid)),
+        callback=lambda t, s, d: rigid.append(int(d["sand"].n_rigid)),
     )
     x = sand_positions(state)
     assert np.linalg.norm(x - x_settled, axis=1).max() <= 0.1 * dx
@@ -413,9 +424,12 @@ def test_gradients_of_runout_and_profile_match_finite_differences():
     with jax.enable_x64(True):
         dx = 0.01
         scene = sand_scene((0.3, 0.12), dx, [((0.0, 0.0), (0.08, 0.08))], cohesion=40.0)
-        cfg = scene.cfg.replace(smooth_yield=True)
-        params = _to64(scene.params._replace(yield_temperature=jnp.float32(30.0)))
-        state, _ = st.initialize_jit(_to64(scene.state), params, cfg)
+        cfg = scene.cfg.replace(sand={"smooth_yield": True})
+        params = scene.params._replace(
+            sand=scene.params.sand._replace(yield_temperature=jnp.float32(30.0))
+        )
+        params = _to64(params)
+        state, nbrs, _ = ro.initialize_jit(_to64(scene.state), params, cfg)
         sand = state.kind == SAND
         m = jnp.where(sand, state.mass, 0.0)
         bins = jnp.arange(0.0, 0.3, dx) + 0.5 * dx
@@ -433,8 +447,8 @@ def test_gradients_of_runout_and_profile_match_finite_differences():
         n_steps = 450
 
         def observables(phi, coh):
-            p = params._replace(friction_angle=phi, cohesion=coh)
-            s, diag = st.advance(state, p, cfg, n_steps)
+            p = params._replace(sand=params.sand._replace(friction_angle=phi, cohesion=coh))
+            s, _, diag = ro.advance(state, nbrs, p, cfg, n_steps)
             x = jnp.where(sand, s.x[:, 0], -1.0)
             tau = 0.5 * dx  # a smooth maximum: the runout
             front = tau * jax.scipy.special.logsumexp(jnp.where(sand, x / tau, -jnp.inf))
@@ -447,11 +461,11 @@ def test_gradients_of_runout_and_profile_match_finite_differences():
                 axis=0,
             )
             loss = jnp.sum((depth - target) ** 2) / jnp.sum(target**2)
-            return jnp.stack([front, loss]), diag.n_rigid
+            return jnp.stack([front, loss]), diag["sand"].n_rigid
 
         fwd = jax.jit(observables)
         jac = jax.jit(jax.jacrev(lambda a, b: observables(a, b)[0], argnums=(0, 1)))
-        phi0, c0 = params.friction_angle, params.cohesion
+        phi0, c0 = params.sand.friction_angle, params.sand.cohesion
         g_phi, g_c = (np.asarray(g) for g in jac(phi0, c0))
         for k, (g, eps) in enumerate(((g_phi, 1e-8), (g_c, 1e-6))):
             args_p, args_m = [phi0, c0], [phi0, c0]
@@ -472,12 +486,16 @@ def test_gradients_of_runout_and_profile_match_finite_differences():
 
 def test_sand_step_compiles_once_for_new_params():
     scene = sand_scene((0.3, 0.1), 0.01, [((0.0, 0.0), (0.06, 0.06))])
-    fn = jax.jit(st.advance, static_argnames=("cfg", "n_steps"))
-    s0, _ = st.initialize_jit(scene.state, scene.params, scene.cfg)
-    a = jax.block_until_ready(fn(s0, scene.params, scene.cfg, 20))
+    fn = jax.jit(ro.advance, static_argnames=("cfg", "n_steps"))
+    s0, nbrs, _ = ro.initialize_jit(scene.state, scene.params, scene.cfg)
+    a = jax.block_until_ready(fn(s0, nbrs, scene.params, scene.cfg, 20))
     size = fn._cache_size()
-    p2 = scene.params._replace(friction_angle=jnp.float32(0.7), cohesion=jnp.float32(200.0))
-    b = jax.block_until_ready(fn(s0, p2, scene.cfg, 20))
+    p2 = scene.params._replace(
+        sand=scene.params.sand._replace(
+            friction_angle=jnp.float32(0.7), cohesion=jnp.float32(200.0)
+        )
+    )
+    b = jax.block_until_ready(fn(s0, nbrs, p2, scene.cfg, 20))
     assert fn._cache_size() == size
     assert not np.allclose(np.asarray(a[0].x), np.asarray(b[0].x))
     assert np.all(np.asarray(a[0].kind)[np.asarray(s0.kind) == FREE] == FREE)

@@ -11,9 +11,11 @@ import pytest
 
 import jaxsand
 from jaxsand import scene as scene_mod
-from jaxsand.params import make_params
+from jaxsand.core.errors import raised
+from jaxsand.core.params import make_params
+from jaxsand.rollout import initialize_jit
 from jaxsand.scene import DEFAULT_SCENE, SceneError, load_scene
-from jaxsand.step import initialize_jit, stable_dt
+from jaxsand.sph.timestep import stable_dt
 
 
 def _set(path: str, value):
@@ -94,9 +96,14 @@ MALFORMED = [
         "[neighbors] wall_capacity must be > 0",
     ),
     (
-        "pair loop",
-        _set("neighbors", {"pair_loop": "numba"}),
-        "[neighbors] pair_loop must be one of 'native', 'scan', 'dense', got 'numba'",
+        "backend",
+        _set("neighbors", {"backend": "native"}),
+        "[neighbors] backend must be one of 'numba', 'jax', got 'native'",
+    ),
+    (
+        "pair sum",
+        _set("neighbors", {"pair_sum": "numba"}),
+        "[neighbors] pair_sum must be one of 'scan', 'dense', got 'numba'",
     ),
     ("negative damping", _set("time.damping", -1.0), "[time] damping must be >= 0, got -1.0"),
     ("damping type", _set("time.damping", "0.1"), "[time] damping must be a number, got '0.1'"),
@@ -257,8 +264,8 @@ def test_mass_calibration_gives_rest_density(dim, material):
             ],
         }
     )
-    state, diag = initialize_jit(s.state, s.params, s.cfg)
-    assert int(diag.flags) == 0
+    state, _, diag = initialize_jit(s.state, s.params, s.cfg)
+    assert raised(diag) == 0
     kind = np.asarray(state.kind)
     x, rho = np.asarray(state.x)[kind > 0], np.asarray(state.rho)[kind > 0]
     h = s.cfg.support
@@ -273,15 +280,17 @@ def test_defaults_and_sizing(tiny_dict):
     cfg, n = s.cfg, int(np.sum(np.asarray(s.state.kind) > 0))
     assert n == 100 + 30
     assert cfg.capacity % 64 == 0 and cfg.capacity >= 1.25 * n
-    assert cfg.support == pytest.approx(3.0 * 0.02) and cfg.skin == pytest.approx(0.3 * 0.02)
+    assert cfg.support == pytest.approx(3.0 * 0.02) and cfg.neighbors.skin == pytest.approx(
+        0.3 * 0.02
+    )
     np.testing.assert_allclose(np.asarray(s.state.h)[:n], cfg.support, rtol=1e-6)
-    assert cfg.neighbor_capacity == math.ceil(1.3 * math.pi * cfg.search_radius**2 / 0.02**2)
+    assert cfg.neighbors.capacity == math.ceil(1.3 * math.pi * cfg.search_radius**2 / 0.02**2)
     assert s.steps_per_frame * cfg.dt == pytest.approx(s.frame_every, rel=1e-12)
     assert s.n_frames == 3
     v_max = math.sqrt(2 * 9.81 * 0.19)
     assert float(s.params.sound_speed) == pytest.approx(10 * v_max, rel=1e-6)
     assert cfg.dt <= stable_dt(0.02, 10 * v_max, v_max, 1e-3, 1000.0)
-    assert float(s.params.friction_angle) == pytest.approx(math.radians(30.0))
+    assert float(s.params.sand.friction_angle) == pytest.approx(math.radians(30.0))
     assert float(s.params.gravity) == pytest.approx(9.81)
     assert s.output == {"formats": ["npz", "vtk"], "preview": True}
     kind = np.asarray(s.state.kind)
@@ -296,12 +305,16 @@ def test_given_values_are_used(tiny_dict):
     tiny_dict["neighbors"] = {"capacity": 40, "cell_capacity": 30, "skin": 0.5}
     tiny_dict["body"][0]["velocity"] = [1.0, 0.0]
     s = load_scene(tiny_dict)
-    assert s.cfg.capacity == 200 and s.cfg.neighbor_capacity == 40 and s.cfg.cell_capacity == 30
-    assert s.cfg.support == pytest.approx(0.05) and s.cfg.skin == pytest.approx(0.01)
+    assert (
+        s.cfg.capacity == 200
+        and s.cfg.neighbors.capacity == 40
+        and s.cfg.neighbors.cell_capacity == 30
+    )
+    assert s.cfg.support == pytest.approx(0.05) and s.cfg.neighbors.skin == pytest.approx(0.01)
     assert s.cfg.dt == pytest.approx(1e-4) and s.steps_per_frame == 200
     assert float(s.params.sound_speed) == 40.0
-    assert float(s.params.cohesion) == 50.0
-    assert float(s.params.friction_angle) == pytest.approx(math.radians(35.0))
+    assert float(s.params.sand.cohesion) == 50.0
+    assert float(s.params.sand.friction_angle) == pytest.approx(math.radians(35.0))
     v = np.asarray(s.state.v)[np.asarray(s.state.kind) == 1]
     np.testing.assert_allclose(v, [[1.0, 0.0]] * len(v))
 
@@ -309,14 +322,14 @@ def test_given_values_are_used(tiny_dict):
 def test_damping_and_yield_keys_reach_params_and_config(tiny_dict):
     s = load_scene(tiny_dict)
     default = make_params()
-    assert float(s.params.damping) == 0.0 and s.cfg.smooth_yield is False
-    assert float(s.params.yield_temperature) == float(default.yield_temperature)
+    assert float(s.params.damping) == 0.0 and s.cfg.sand.smooth_yield is False
+    assert float(s.params.sand.yield_temperature) == float(default.sand.yield_temperature)
     tiny_dict["time"]["damping"] = 40.0
     tiny_dict["sand"] = {"smooth_yield": True, "yield_temperature": 250.0}
     s = load_scene(tiny_dict)
     assert float(s.params.damping) == 40.0
-    assert s.cfg.smooth_yield is True
-    assert float(s.params.yield_temperature) == 250.0
+    assert s.cfg.sand.smooth_yield is True
+    assert float(s.params.sand.yield_temperature) == 250.0
     tiny_dict["time"]["damping"] = 0  # an integer is a number too
     assert float(load_scene(tiny_dict).params.damping) == 0.0
 
@@ -352,7 +365,7 @@ def test_public_api():
         "SimulationError",
     ):
         assert hasattr(jaxsand, name)
-    assert callable(jaxsand.step.step) and callable(jaxsand.step.rollout)
+    assert callable(jaxsand.pipeline.step) and callable(jaxsand.rollout.rollout)
 
 
 def test_readme_scene_block_loads():

@@ -8,20 +8,22 @@ import numpy as np
 import pytest
 from helpers import box_config, fill_state, lattice
 
-from jaxsand import boundary, fluid, kernels
-from jaxsand import step as st
-from jaxsand.params import make_params
-from jaxsand.state import WATER
+from jaxsand import rollout as ro
+from jaxsand.core import errors
+from jaxsand.core.params import NeighborConfig, make_params
+from jaxsand.core.state import WATER
+from jaxsand.physics import water
+from jaxsand.sph import kernels
 
 
-def _state(x, v, dx, support, capacity, k):
+def _state(x, v, dx, support, capacity):
     """Water particles x [n, d] with velocities v in a state of the given capacity, each of the
     mass that gives ρ0 = 1000 kg/m³ by summation inside a lattice of spacing dx."""
     dim = x.shape[1]
     off = np.arange(-4, 5) * dx
     grid = np.stack(np.meshgrid(*[off] * dim), -1).reshape(-1, dim)
     wsum = float(jnp.sum(kernels.w(jnp.asarray(np.linalg.norm(grid, axis=1)), support, dim)))
-    return fill_state(x, capacity, k, kind=WATER, mass=1000.0 / wsum, h=support, v=v)
+    return fill_state(x, capacity, kind=WATER, mass=1000.0 / wsum, h=support, v=v)
 
 
 DX = 0.01
@@ -39,11 +41,9 @@ def blob_case():
         spacing=DX,
         support=3 * DX,
         dt=1.5e-4,
-        neighbor_capacity=48,
-        cell_capacity=16,
-        skin=0.3 * DX,
+        neighbors=NeighborConfig(capacity=48, cell_capacity=16, skin=0.3 * DX),
     )
-    return _state(x, v, DX, 3 * DX, cfg.capacity, cfg.neighbor_capacity), cfg
+    return _state(x, v, DX, 3 * DX, cfg.capacity), cfg
 
 
 @functools.cache
@@ -57,19 +57,19 @@ def collapse_case():
         spacing=DX,
         support=3 * DX,
         dt=2e-4,
-        neighbor_capacity=48,
-        cell_capacity=16,
-        skin=0.3 * DX,
+        neighbors=NeighborConfig(capacity=48, cell_capacity=16, skin=0.3 * DX),
     )
-    return _state(x, np.zeros_like(x), DX, 3 * DX, cfg.capacity, cfg.neighbor_capacity), cfg
+    return _state(x, np.zeros_like(x), DX, 3 * DX, cfg.capacity), cfg
 
 
 def test_mass_exact_and_momentum_conserved_without_gravity():
     s0, cfg = blob_case()
-    params = make_params(gravity=0.0, sound_speed=20.0, viscosity=0.01, artificial_viscosity=0.1)
-    s, _ = st.initialize_jit(s0, params, cfg)
-    s, diag = st.advance_jit(s, params, cfg, 300)
-    assert int(diag.flags) == 0
+    params = make_params(
+        gravity=0.0, sound_speed=20.0, water=dict(viscosity=0.01, artificial_viscosity=0.1)
+    )
+    s, nbrs, _ = ro.initialize_jit(s0, params, cfg)
+    s, nbrs, diag = ro.advance_jit(s, nbrs, params, cfg, 300)
+    assert errors.raised(diag) == 0
     assert float(jnp.sum(s.mass)) == float(jnp.sum(s0.mass))
     p0 = np.asarray(jnp.sum(s0.mass[:, None] * s0.v, 0), np.float64)
     p1 = np.asarray(jnp.sum(s.mass[:, None] * s.v, 0), np.float64)
@@ -77,26 +77,27 @@ def test_mass_exact_and_momentum_conserved_without_gravity():
     assert np.linalg.norm(p1 - p0) / scale < 1e-5
     # the flow did something: kinetic energy changed by more than round-off
     ke0 = 0.5 * float(jnp.sum(s0.mass[:, None] * s0.v**2))
-    assert abs(float(diag.kinetic_energy) - ke0) > 1e-3 * ke0
+    assert abs(float(diag["boundaries"].kinetic_energy) - ke0) > 1e-3 * ke0
 
 
 def test_changing_params_does_not_recompile():
     s0, cfg = collapse_case()
-    fn = jax.jit(st.advance, static_argnames=("cfg", "n_steps"))
-    a = jax.block_until_ready(fn(s0, make_params(viscosity=0.01), cfg, 5))
+    s0, nbrs, _ = ro.initialize_jit(s0, make_params(), cfg)
+    fn = jax.jit(ro.advance, static_argnames=("cfg", "n_steps"))
+    a = jax.block_until_ready(fn(s0, nbrs, make_params(water=dict(viscosity=0.01)), cfg, 5))
     compiled = fn._cache_size()
     b = jax.block_until_ready(
-        fn(s0, make_params(viscosity=0.02, sound_speed=25.0, gravity=9.0), cfg, 5)
+        fn(s0, nbrs, make_params(sound_speed=25.0, gravity=9.0, water=dict(viscosity=0.02)), cfg, 5)
     )
     assert fn._cache_size() == compiled
     assert not np.allclose(np.asarray(a[0].x), np.asarray(b[0].x))
 
 
 def _final_kinetic_energy(mu, s0, cfg, n_steps):
-    params = make_params(viscosity=mu, sound_speed=15.0, artificial_viscosity=0.05)
-    s, _ = st.initialize(s0, params, cfg)
-    s, diag = st.advance(s, params, cfg, n_steps)
-    return diag.kinetic_energy
+    params = make_params(sound_speed=15.0, water=dict(viscosity=mu, artificial_viscosity=0.05))
+    s, nbrs, _ = ro.initialize(s0, params, cfg)
+    s, nbrs, diag = ro.advance(s, nbrs, params, cfg, n_steps)
+    return diag["boundaries"].kinetic_energy
 
 
 def test_vmap_over_four_viscosities():
@@ -124,35 +125,23 @@ def test_uniform_support_path_equals_the_shooting_gathering_average():
 
     s0, cfg = collapse_case()
     params = make_params()
-    s, _ = st.initialize_jit(s0, params, cfg)
+    s, nbrs, _ = ro.initialize_jit(s0, params, cfg)
+    nbr = nbrs.nbr
     general = cfg.replace(uniform_support=False)
-    rho_u = fluid.density_summation(s, params, cfg)
-    rho_g = fluid.density_summation(s, params, general)
+    images = water.wall_images(s, cfg)
+    rho_u = water.density(s, nbr, images, params, cfg)
+    rho_g = water.density(s, nbr, images, params, general)
     np.testing.assert_allclose(np.asarray(rho_u), np.asarray(rho_g), rtol=1e-5)
-    p = fluid.tait_pressure(rho_u, params.water_density, params.sound_speed, cfg.gamma)
-    a_u = fluid.water_acceleration(s, rho_u, p, params, cfg)
-    a_g = fluid.water_acceleration(s, rho_u, p, params, general)
+    p = water.tait_pressure(rho_u, params.water.density, params.sound_speed, cfg.gamma)
+    a_u = water.water_acceleration(s, nbr, images, rho_u, p, params, cfg)
+    a_g = water.water_acceleration(s, nbr, images, rho_u, p, params, general)
     np.testing.assert_allclose(np.asarray(a_u), np.asarray(a_g), rtol=1e-4, atol=1e-3)
-    # with unequal supports the pair terms stay antisymmetric: momentum is conserved (the JAX
-    # terms, with the walls' share taken out; test_native checks the compiled loops against them)
-    general = general.replace(pair_loop="scan")
+    # with unequal supports the pair terms stay antisymmetric: momentum is conserved (the pair
+    # terms alone, without the walls' share; test_native checks the compiled loops against them)
     h = s.h * (1.0 + 0.2 * jnp.sin(jnp.arange(s.h.shape[0])))
     s2 = s._replace(h=jnp.where(s.alive, h, 0.0), v=s.v + 0.1)
-    a = fluid.water_acceleration(s2, rho_u, p, params, general)
-    images = fluid.wall_images(s2, general)
-    walls = boundary.image_pressure_acceleration(
-        s2.x, fluid.safe_support(s2), rho_u, p, s2.mass, s2.nbr, images, general, params.gravity
-    ) + boundary.wall_viscous_acceleration(
-        s2.x,
-        s2.v,
-        fluid.safe_support(s2),
-        rho_u,
-        params.water_density,
-        params.artificial_viscosity,
-        params.sound_speed,
-        general,
-    )
-    internal = jnp.where(s2.alive[:, None], a - walls, 0.0)
+    a = water.pair_acceleration(s2, nbr, rho_u, p, s2.mass, params, general)
+    internal = jnp.where(s2.alive[:, None], a, 0.0)
     total = jnp.sum(s2.mass[:, None] * internal, axis=0)
     scale = jnp.sum(s2.mass[:, None] * jnp.abs(internal), axis=0)
     assert np.all(np.abs(np.asarray(total)) < 1e-4 * np.asarray(scale))
@@ -160,16 +149,16 @@ def test_uniform_support_path_equals_the_shooting_gathering_average():
 
 def test_a_water_only_config_leaves_the_sand_stage_out_and_says_so_if_sand_appears(tiny_dict):
     from jaxsand import load_scene
-    from jaxsand.errors import SimulationError, check
-    from jaxsand.state import SAND
+    from jaxsand.core.errors import SimulationError, check
+    from jaxsand.core.state import SAND
 
     tiny_dict["body"] = tiny_dict["body"][:1]  # the water column only
     scene = load_scene(tiny_dict)
-    assert scene.cfg.sand is False
-    s, diag = st.initialize_jit(scene.state, scene.params, scene.cfg)
-    s, diag = st.advance_jit(s, scene.params, scene.cfg, 3)
+    assert scene.cfg.sand.enabled is False
+    s, nbrs, diag = ro.initialize_jit(scene.state, scene.params, scene.cfg)
+    s, nbrs, diag = ro.advance_jit(s, nbrs, scene.params, scene.cfg, 3)
     check(diag, scene.cfg)
     sandy = s._replace(kind=s.kind.at[0].set(SAND))
-    _, diag = st.advance_jit(sandy, scene.params, scene.cfg, 1)
-    with pytest.raises(SimulationError, match="sand=True"):
+    _, _, diag = ro.advance_jit(sandy, nbrs, scene.params, scene.cfg, 1)
+    with pytest.raises(SimulationError, match="enabled"):
         check(diag, scene.cfg)

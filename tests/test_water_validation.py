@@ -10,9 +10,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsand import fluid, kernels, load_scene
-from jaxsand import step as st
-from jaxsand.fluid import tait_pressure
+from jaxsand import load_scene
+from jaxsand import rollout as ro
+from jaxsand.core.errors import raised
+from jaxsand.physics import water
+from jaxsand.physics.water import tait_pressure
+from jaxsand.sph import kernels
 
 DATA = Path(__file__).resolve().parent / "data"
 
@@ -41,12 +44,12 @@ def dam_break_scene(a: float, per_a: int) -> dict:
 def dam_break_front(a: float = 0.1, per_a: int = 20) -> tuple[np.ndarray, np.ndarray, float]:
     """Front Z = z/a at T = t sqrt(2g/a) = 0.5, 1, ..., 3, and the largest compression."""
     scene = load_scene(dam_break_scene(a, per_a))
-    s, _ = st.initialize_jit(scene.state, scene.params, scene.cfg)
+    s, nbrs, _ = ro.initialize_jit(scene.state, scene.params, scene.cfg)
     times, fronts, comp = [], [], 0.0
     for k in range(scene.n_frames):
-        s, diag = st.advance_jit(s, scene.params, scene.cfg, scene.steps_per_frame)
-        assert int(diag.flags) == 0
-        comp = max(comp, float(diag.max_compression))
+        s, nbrs, diag = ro.advance_jit(s, nbrs, scene.params, scene.cfg, scene.steps_per_frame)
+        assert raised(diag) == 0
+        comp = max(comp, float(diag["densities"].max_compression))
         x = np.asarray(s.x)[np.asarray(s.alive)]
         times.append((k + 1) * scene.steps_per_frame * scene.cfg.dt * np.sqrt(2 * 9.81 / a))
         fronts.append(x[:, 0].max() / a)
@@ -67,7 +70,7 @@ def test_dam_break_front_within_ten_percent(data):
 def test_dam_break_front_advances_and_stays_nearly_incompressible():
     t, z, comp = dam_break_front()
     assert np.all(np.diff(z) > 0)
-    assert comp < 0.03  # c0 = 10 v_max keeps |ρ/ρ0 − 1| at a few per cent even at impact
+    assert comp < 0.03, comp  # c0 = 10 v_max keeps |ρ/ρ0 − 1| at a few per cent even at impact
 
 
 @functools.cache
@@ -89,23 +92,23 @@ def settled_tank():
         }
     )
     cfg, params = scene.cfg, scene.params
-    s, _ = st.initialize_jit(scene.state, params, cfg)
+    s, nbrs, _ = ro.initialize_jit(scene.state, params, cfg)
     settle = params._replace(damping=jnp.float32(5.0))
     n = scene.steps_per_frame
     for _ in range(30):  # 1.5 s of damped settling
-        s, diag = st.advance_jit(s, settle, cfg, n)
+        s, nbrs, diag = ro.advance_jit(s, nbrs, settle, cfg, n)
     energies = []
     for _ in range(20):  # 1 s without damping (same compiled function: only Params change)
-        s, diag = st.advance_jit(s, params, cfg, n)
-        assert int(diag.flags) == 0
-        energies.append(float(diag.kinetic_energy))
-    return s, params, cfg, depth, dx, np.array(energies)
+        s, nbrs, diag = ro.advance_jit(s, nbrs, params, cfg, n)
+        assert raised(diag) == 0
+        energies.append(float(diag["boundaries"].kinetic_energy))
+    return s, nbrs.nbr, params, cfg, depth, dx, np.array(energies)
 
 
-def _kernel_average(s, cfg, field: np.ndarray) -> np.ndarray:
+def _kernel_average(s, nbr, cfg, field: np.ndarray) -> np.ndarray:
     """What a pressure probe reads at each particle: the kernel (Shepard) interpolation
     Σ_j V_j f_j W_ij / Σ_j V_j W_ij over the particle and its neighbors (V = m/ρ)."""
-    nbr = np.asarray(s.nbr)
+    nbr = np.asarray(nbr)
     x = np.vstack([np.asarray(s.x), np.full((1, cfg.dim), 1e6)])
     vol = np.append(np.asarray(s.mass) / np.asarray(s.rho), 0.0)
     f = np.append(field, 0.0)
@@ -117,11 +120,11 @@ def _kernel_average(s, cfg, field: np.ndarray) -> np.ndarray:
 
 
 def test_hydrostatic_pressure_profile():
-    s, params, cfg, depth, dx, _ = settled_tank()
+    s, nbr, params, cfg, depth, dx, _ = settled_tank()
     alive = np.asarray(s.alive)
-    rho0 = float(params.water_density)
-    p_all = np.asarray(tait_pressure(s.rho, params.water_density, params.sound_speed, cfg.gamma))
-    probe = _kernel_average(s, cfg, p_all)[alive]
+    rho0 = float(params.water.density)
+    p_all = np.asarray(tait_pressure(s.rho, params.water.density, params.sound_speed, cfg.gamma))
+    probe = _kernel_average(s, nbr, cfg, p_all)[alive]
     x, rho, p = np.asarray(s.x)[alive], np.asarray(s.rho)[alive], p_all[alive]
     depth = float(np.asarray(s.mass).sum()) / (rho0 * 0.3)  # the fill height, from the mass
     p_bottom = rho0 * 9.81 * depth
@@ -178,24 +181,26 @@ def test_walls_conserve_energy():
     rho0, c0, gamma, g = 1000.0, float(params.sound_speed), cfg.gamma, float(params.gravity)
     b = rho0 * c0**2 / gamma
 
-    def energy(s):
+    def energy(s, nbrs):
         a = np.asarray(s.alive)
         m = np.asarray(s.mass, np.float64)[a]
-        rho = np.maximum(np.asarray(fluid.density_summation(s, params, cfg), np.float64)[a], rho0)
+        images = water.wall_images(s, cfg)
+        rho = water.density(s, nbrs.nbr, images, params, cfg)
+        rho = np.maximum(np.asarray(rho, np.float64)[a], rho0)
         tait = b * ((rho / rho0) ** (gamma - 1) / (rho0 * (gamma - 1)) + 1 / rho)
         tait -= b * (1 / (rho0 * (gamma - 1)) + 1 / rho0)  # e(ρ) = ∫ p/ρ² dρ, zero at ρ0
         v = np.asarray(s.v, np.float64)[a]
         kinetic = 0.5 * np.sum(m * np.sum(v * v, axis=1))
         return kinetic, np.sum(m * tait) + np.sum(m * g * np.asarray(s.x, np.float64)[a, 1])
 
-    s, _ = st.initialize_jit(scene.state, params, cfg)
+    s, nbrs, _ = ro.initialize_jit(scene.state, params, cfg)
     stir = 0.05 * np.random.default_rng(0).standard_normal(s.v.shape)  # m/s
     s = s._replace(v=jnp.where(s.alive[:, None], jnp.asarray(stir, jnp.float32), 0.0))
-    kinetic0, rest = energy(s)
+    kinetic0, rest = energy(s, nbrs)
     e0, drift = kinetic0 + rest, 0.0
     for _ in range(scene.n_frames):
-        s, diag = st.advance_jit(s, params, cfg, scene.steps_per_frame)
-        assert int(diag.flags) == 0
-        kinetic, rest = energy(s)
+        s, nbrs, diag = ro.advance_jit(s, nbrs, params, cfg, scene.steps_per_frame)
+        assert raised(diag) == 0
+        kinetic, rest = energy(s, nbrs)
         drift = max(drift, abs(kinetic + rest - e0))
     assert drift < 0.03 * kinetic0, (drift, kinetic0)

@@ -180,16 +180,16 @@ def rest() -> None:
     dx = 0.005
     width, depth = 40 * dx, 10 * dx
     scene = tv.sand_scene((width, 2.0 * depth), dx, [((0.0, 0.0), (width, depth))])
-    state, params = tv.start(scene)
+    state, nbrs, params = tv.start(scene)
     x_init = tv.sand_positions(state)
     ts, disp, rigid = [], [], []
 
     def record(t, s, d):
         ts.append(t)
         disp.append(np.linalg.norm(tv.sand_positions(s) - x_init, axis=1).max() / dx)
-        rigid.append(int(d.n_rigid))
+        rigid.append(int(d["sand"].n_rigid))
 
-    tv.advance(state, params, scene.cfg, 2.2, chunk=0.02, callback=record)
+    tv.advance(state, nbrs, params, scene.cfg, 2.2, chunk=0.02, callback=record)
     ts, disp = np.array(ts), np.array(disp)
     settled = disp[np.searchsorted(ts, 0.2 - 1e-9)]
     after = np.abs(disp[ts >= 0.2] - settled).max()

@@ -27,7 +27,7 @@ from test_water_validation import (  # noqa: E402
     settled_tank,
 )
 
-from jaxsand.fluid import tait_pressure  # noqa: E402
+from jaxsand.physics.water import tait_pressure  # noqa: E402
 
 
 def dam_break() -> None:
@@ -78,12 +78,12 @@ def dam_break() -> None:
 
 
 def hydrostatic() -> None:
-    s, params, cfg, _, dx, energies = settled_tank()
+    s, nbr, params, cfg, _, dx, energies = settled_tank()
     alive = np.asarray(s.alive)
-    p_all = np.asarray(tait_pressure(s.rho, params.water_density, params.sound_speed, cfg.gamma))
-    probe = _kernel_average(s, cfg, p_all)[alive]
+    p_all = np.asarray(tait_pressure(s.rho, params.water.density, params.sound_speed, cfg.gamma))
+    probe = _kernel_average(s, nbr, cfg, p_all)[alive]
     x, p = np.asarray(s.x)[alive], p_all[alive]
-    rho0 = float(params.water_density)
+    rho0 = float(params.water.density)
     depth = float(np.asarray(s.mass).sum()) / (rho0 * 0.3)
     ref = rho0 * 9.81 * (depth - x[:, 1])
     p_bottom = rho0 * 9.81 * depth

@@ -18,47 +18,55 @@ import functools
 import jax.numpy as jnp
 import numpy as np
 
+from ..core.formula import F, formula, maximum, sqrt
+
 SIGMA = {2: 7.0 / np.pi, 3: 21.0 / (2.0 * np.pi)}
 ETA2 = 0.01  # regulariser of 1/r² terms, in units of the smoothing length h/2 squared
+R2_FLOOR = 1e-20  # added to r² under the square root, so that r = 0 has a finite derivative
 
 
-def _shape(q):
-    """(1 − q)^4 (1 + 4q) on q in [0, 1], zero beyond; numpy or jax input."""
-    one_minus = jnp.maximum(1.0 - q, 0.0)
-    return one_minus**4 * (1.0 + 4.0 * q)
+def factors(h, dim: int):
+    """(σ_d/h^d, −20 σ_d/h^(d+2)): the per-particle factors of ``wendland``. h [any] or a float."""
+    c_w = SIGMA[dim] / h**dim
+    return c_w, -20.0 * SIGMA[dim] / h ** (dim + 2)
 
 
-def w(r: jnp.ndarray, h: jnp.ndarray, dim: int) -> jnp.ndarray:
-    """Kernel value W(r, h) [any shape] (thesis eq. 1 weights)."""
+@formula
+def pair_distance(r2):
+    """r = sqrt(r² + R2_FLOOR): a pair's distance, with a finite derivative at r = 0."""
+    return sqrt(r2 + F(R2_FLOOR))
+
+
+@formula
+def wendland(r, h, c_w, c_f):
+    """Thesis eq. (1) weights, the Wendland C2 kernel and its gradient factor: (W(r, h), F) with
+    ∇W = F x, sharing the powers of (1 − q), q = r/h; c_w, c_f from ``factors``."""
     q = r / h
-    return SIGMA[dim] / h**dim * _shape(q)
-
-
-def grad_w_factor(r: jnp.ndarray, h: jnp.ndarray, dim: int) -> jnp.ndarray:
-    """Scalar F with ∇_i W(x_ij, h) = F · x_ij  [any shape]; F <= 0."""
-    q = r / h
-    one_minus = jnp.maximum(1.0 - q, 0.0)
-    return -20.0 * SIGMA[dim] / h ** (dim + 2) * one_minus**3
-
-
-def w_and_grad_factor(r: jnp.ndarray, h, dim: int) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """(W(r, h), F) with ∇W = F x, sharing the powers of (1 − q). [any shape] each."""
-    q = r / h
-    om = jnp.maximum(1.0 - q, 0.0)
+    om = maximum(F(1.0) - q, F(0.0))
     om3 = om * om * om
-    return SIGMA[dim] / h**dim * om3 * om * (1.0 + 4.0 * q), -20.0 * SIGMA[dim] / h ** (
-        dim + 2
-    ) * om3
+    return c_w * om3 * om * (F(1.0) + F(4.0) * q), c_f * om3
 
 
-def w_sym(r, h_i, h_j, dim: int):
-    """Shooting–gathering average W̄_ij = ½(W(r, h_i) + W(r, h_j)) (Desbrun & Cani 1996)."""
-    return 0.5 * (w(r, h_i, dim) + w(r, h_j, dim))
+@formula
+def pair_kernel(r, h_i, cw_i, cf_i, h_j, cw_j, cf_j, uniform):
+    """(W̄_ij, F̄_ij, h̄_ij) of a pair at distance r: the kernel of the one support under
+    ``uniform`` (Config.uniform_support; the j side is then not read), else the shooting–gathering
+    averages W̄ = ½(W(r, h_i) + W(r, h_j)), F̄ likewise (Desbrun & Cani 1996), h̄ = ½(h_i + h_j)."""
+    w_i, f_i = wendland(r, h_i, cw_i, cf_i)
+    if uniform:
+        return w_i, f_i, h_i
+    w_j, f_j = wendland(r, h_j, cw_j, cf_j)
+    return F(0.5) * (w_i + w_j), F(0.5) * (f_i + f_j), F(0.5) * (h_i + h_j)
 
 
-def grad_w_sym_factor(r, h_i, h_j, dim: int):
-    """Scalar F̄ with ∇W̄_ij = F̄ · x_ij, the symmetric average of ``grad_w_factor``."""
-    return 0.5 * (grad_w_factor(r, h_i, dim) + grad_w_factor(r, h_j, dim))
+def w(r: jnp.ndarray, h, dim: int) -> jnp.ndarray:
+    """Kernel value W(r, h) [any shape] (``wendland``)."""
+    return wendland(r, h, *factors(h, dim))[0]
+
+
+def grad_w_factor(r: jnp.ndarray, h, dim: int) -> jnp.ndarray:
+    """Scalar F with ∇_i W(x_ij, h) = F · x_ij  [any shape]; F <= 0 (``wendland``)."""
+    return wendland(r, h, *factors(h, dim))[1]
 
 
 def _plane_integral(q: np.ndarray, dim: int, weight) -> np.ndarray:

@@ -25,8 +25,8 @@ class State(NamedTuple):
     h           [C]     kernel support radius [m]
     absorbed    [C]     water mass held in a sand particle [kg]
     saturation  [C]     pore saturation of a sand particle, in [0, 1]
-    nbr         [C, K]  neighbor slot indices, C where a slot of the list is empty (int32)
-    x_ref       [C, d]  positions when the neighbor list was built (Verlet skin test)
+
+    The neighbor list is kept apart (``jaxsand.sph.neighbors.NeighborList``).
     """
 
     x: jnp.ndarray
@@ -37,8 +37,6 @@ class State(NamedTuple):
     h: jnp.ndarray
     absorbed: jnp.ndarray
     saturation: jnp.ndarray
-    nbr: jnp.ndarray
-    x_ref: jnp.ndarray
 
     @property
     def capacity(self) -> int:
@@ -50,7 +48,26 @@ class State(NamedTuple):
         return self.kind != FREE
 
 
-def empty_state(capacity: int, dim: int, neighbor_capacity: int) -> State:
+class Frame(NamedTuple):
+    """What a rollout saves of a State: the fields of the output contract, C slots each.
+
+    x [C, d], v [C, d], kind [C], mass [C], absorbed [C], saturation [C] (as in State).
+    """
+
+    x: jnp.ndarray
+    v: jnp.ndarray
+    kind: jnp.ndarray
+    mass: jnp.ndarray
+    absorbed: jnp.ndarray
+    saturation: jnp.ndarray
+
+
+def frame_of(state: State) -> Frame:
+    """The Frame projection of ``state``."""
+    return Frame(*[getattr(state, f) for f in Frame._fields])
+
+
+def empty_state(capacity: int, dim: int) -> State:
     """A state whose every slot is free."""
     c = capacity
     zf = jnp.zeros((c,), jnp.float32)
@@ -63,18 +80,13 @@ def empty_state(capacity: int, dim: int, neighbor_capacity: int) -> State:
         h=zf,
         absorbed=zf,
         saturation=zf,
-        nbr=jnp.full((c, neighbor_capacity), c, jnp.int32),
-        x_ref=jnp.zeros((c, dim), jnp.float32),
     )
 
 
 def release(state: State, mask: jnp.ndarray) -> State:
     """Return the slots where ``mask`` [C] is true to the free pool: kind 0, fields zeroed."""
-    c = state.capacity
 
     def clear(leaf):
-        if leaf is state.nbr:
-            return jnp.where(mask[:, None], c, leaf)
         m = mask.reshape(mask.shape + (1,) * (leaf.ndim - 1))
         return jnp.where(m, jnp.zeros_like(leaf), leaf)
 

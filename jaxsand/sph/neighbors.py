@@ -16,11 +16,34 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import native
-from .params import Config
+from .. import backends
+from ..backends import compiled
+from ..core.context import Context, stage
+from ..core.diagnostics import MAX, OR, SUM, new_flag, set_if
+from ..core.errors import needed
+from ..core.params import Config
+from ..core.state import State
 
 _BLOCK = 2048  # particles per block of the candidate test (bounds the memory of a rebuild)
-FAR = 1.0e6  # position of the padding row that empty list slots point to
+
+
+class NeighborList(NamedTuple):
+    """The neighbor list of a state, kept apart from it.
+
+    nbr    [C, K] int32, neighbor slot indices, C where a slot of the list is empty
+    x_ref  [C, d] positions when the list was built (Verlet skin test)
+    """
+
+    nbr: jnp.ndarray
+    x_ref: jnp.ndarray
+
+
+def empty_list(capacity: int, dim: int, neighbor_capacity: int) -> NeighborList:
+    """A list with every slot empty (to be built before a step reads it)."""
+    return NeighborList(
+        nbr=jnp.full((capacity, neighbor_capacity), capacity, jnp.int32),
+        x_ref=jnp.zeros((capacity, dim), jnp.float32),
+    )
 
 
 class NeighborBuild(NamedTuple):
@@ -58,13 +81,13 @@ def _ravel(c: jnp.ndarray, shape: tuple[int, ...]) -> jnp.ndarray:
 def build(x: jnp.ndarray, alive: jnp.ndarray, cfg: Config) -> NeighborBuild:
     """Neighbor lists of the alive particles: every alive j != i with |x_i − x_j| < search radius.
 
-    x [C, d], alive [C] bool. Free slots get empty lists and appear in no list. Under
-    Config.pair_loop = "native" the same lists come from a compiled loop (``native.build``).
+    x [C, d], alive [C] bool. Free slots get empty lists and appear in no list. The compiled
+    search of ``jaxsand.backends`` gives the same lists in the same order.
     """
     x = jax.lax.stop_gradient(x)
-    if native.applies(x, cfg):
-        return NeighborBuild(*native.build(x, alive, cfg))
-    c_cap, k_cap, m_cap = x.shape[0], cfg.neighbor_capacity, cfg.cell_capacity
+    if backends.runs_compiled(cfg, x):
+        return NeighborBuild(*compiled.build(x, alive, cfg))
+    c_cap, k_cap, m_cap = x.shape[0], cfg.neighbors.capacity, cfg.neighbors.cell_capacity
     shape = cfg.grid_shape
     n_cells = int(np.prod(shape))
     coords = cell_coords(x, cfg)
@@ -118,36 +141,66 @@ def build(x: jnp.ndarray, alive: jnp.ndarray, cfg: Config) -> NeighborBuild:
 def moved_past_skin(x: jnp.ndarray, x_ref: jnp.ndarray, alive: jnp.ndarray, cfg: Config):
     """[] bool: some alive particle moved more than half the skin since the last build."""
     d2 = jnp.sum((x - x_ref) ** 2, axis=-1)
-    return jnp.any(alive & (d2 > (0.5 * cfg.skin) ** 2))
+    return jnp.any(alive & (d2 > (0.5 * cfg.neighbors.skin) ** 2))
 
 
-def pad(field: jnp.ndarray, fill: float) -> jnp.ndarray:
-    """Append the padding row (index C) that empty list slots point to: [C, ...] -> [C+1, ...]."""
-    row = jnp.full((1,) + field.shape[1:], fill, field.dtype)
-    return jnp.concatenate([field, row], axis=0)
+class NeighborReport(NamedTuple):
+    """The neighbor stage's diagnostics: flags; max_neighbors and max_occupancy, the most
+    neighbors of one particle and particles of one cell a rebuild needed; rebuilds."""
+
+    flags: jnp.ndarray
+    max_neighbors: jnp.ndarray
+    max_occupancy: jnp.ndarray
+    rebuilds: jnp.ndarray
+
+    REDUCE = {"flags": OR, "max_neighbors": MAX, "max_occupancy": MAX, "rebuilds": SUM}
 
 
-def pair_sum(fn, nbr: jnp.ndarray, own, other, mode: str = "scan"):
-    """Σ_j fn(own_i, other_j) over each particle's neighbor list.
+def _overflow(problem: str, key: str, field: str):
+    def message(diag, cfg):
+        need = needed(getattr(diag["neighbors"], field))
+        have = getattr(cfg.neighbors, key)
+        return (f"{problem.format(need)} but neighbors.{key} is {have}; raise [neighbors] {key} "
+                f"to at least {need}")  # fmt: skip
 
-    nbr [R, K] (R = C, or any number of rows, such as the wall images of ``boundary``); ``own`` a
-    pytree of [R, ...] arrays; ``other`` a pytree of [C+1, ...] arrays padded with ``pad`` so that
-    empty slots (index C) contribute zero. ``fn`` maps row-aligned pytrees of
-    [C, ...] (or [C, K, ...]) arrays to a pytree of contributions. ``mode="scan"`` loops over the K
-    slots (less memory traffic on CPU); ``"dense"`` gathers all [C, K] pairs at once.
-    """
-    if mode == "dense":
-        oth = jax.tree.map(lambda a: a[nbr], other)
-        own_b = jax.tree.map(lambda a: a[:, None], own)
-        return jax.tree.map(lambda a: jnp.sum(a, axis=1), fn(own_b, oth))
+    return message
 
-    def body(acc, col):
-        oth = jax.tree.map(lambda a: a[col], other)
-        return jax.tree.map(jnp.add, acc, fn(own, oth)), None
 
-    col0 = jax.tree.map(
-        lambda a: jax.ShapeDtypeStruct((nbr.shape[0],) + a.shape[1:], a.dtype), other
+NEIGHBOR_OVERFLOW = new_flag(
+    "neighbor overflow",
+    _overflow("neighbor list overflow: a particle has {} neighbors", "capacity", "max_neighbors"),
+)
+CELL_OVERFLOW = new_flag(
+    "cell overflow",
+    _overflow("search cell overflow: a cell holds {} particles", "cell_capacity", "max_occupancy"),
+)
+
+
+def refresh(state: State, nbrs: NeighborList, cfg: Config, force: bool = False):
+    """Rebuild the list when a particle left half the skin (or when forced); returns
+    (NeighborList, NeighborReport)."""
+
+    def rebuild(_):
+        b = build(state.x, state.alive, cfg)
+        return NeighborList(b.nbr, state.x), b.max_neighbors, b.max_occupancy
+
+    def keep(_):
+        return nbrs, jnp.int32(0), jnp.int32(0)
+
+    if force:
+        moved = jnp.bool_(True)
+        nbrs, need_k, need_m = rebuild(None)
+    else:
+        moved = moved_past_skin(state.x, nbrs.x_ref, state.alive, cfg)
+        nbrs, need_k, need_m = jax.lax.cond(moved, rebuild, keep, None)
+    flags = set_if(need_k > cfg.neighbors.capacity, NEIGHBOR_OVERFLOW) | set_if(
+        need_m > cfg.neighbors.cell_capacity, CELL_OVERFLOW
     )
-    init = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(fn, own, col0))
-    acc, _ = jax.lax.scan(body, init, nbr.T)
-    return acc
+    return nbrs, NeighborReport(flags, need_k, need_m, moved.astype(jnp.int32))
+
+
+@stage("neighbors")
+def neighbors_stage(ctx: Context):
+    """The neighbor list, rebuilt when a particle left half the skin (``refresh``)."""
+    nbrs, report = refresh(ctx.state, ctx.nbrs, ctx.cfg)
+    return ctx._replace(nbrs=nbrs), report

@@ -1,0 +1,1 @@
+"""Box walls: mirror images (density and pressure), wall viscosity, wall friction."""

@@ -1,0 +1,45 @@
+"""Coulomb friction of sand against the box faces (Zhu & Bridson 2005's boundary friction)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ..core.params import Config
+from ..sph.tensor import safe_norm
+
+# A particle within WALL_CONTACT · Δx of a face feels Coulomb friction from it (``floor_friction``).
+WALL_CONTACT = 1.0
+
+
+def floor_friction(x, v, wall_acc, dt, friction, cfg: Config) -> jnp.ndarray:
+    """Coulomb friction of sand against the box faces (Zhu & Bridson 2005's boundary friction).
+
+    For each face (cfg.lower / cfg.upper of every axis, inward normal n) and each particle within
+    WALL_CONTACT · Δx of it, the normal impulse per unit mass this step is
+        j_n = Δt · max(a_wall·n, 0) + max(−v·n, 0) · [x + Δt v crosses the face],
+    the push of the wall images' pressure (``boundary.image_pressure_acceleration``) plus the
+    approach velocity the wall will remove from a particle that would cross it. The tangential
+    velocity v_t = v − (v·n) n is reduced by min(|v_t|, μ j_n) along −v_t/|v_t| (μ = ``friction``,
+    traced, e.g. tan φ): kinetic friction μ N while sliding, and static friction that stops but
+    never reverses the motion, so sand at rest on a floor stays at rest. Faces are applied one
+    after another (edges, corners).
+    x, v (the velocity after all other accelerations), wall_acc [C, d] -> Δv [C, d].
+    """
+    lo = jnp.asarray(cfg.lower, x.dtype)
+    hi = jnp.asarray(cfg.upper, x.dtype)
+    reach = WALL_CONTACT * cfg.spacing
+    out = v
+    for a in range(cfg.dim):
+        for sign, face in ((1.0, lo[a]), (-1.0, hi[a])):
+            dist = sign * (x[:, a] - face)
+            vn = sign * out[:, a]
+            crossing = dist + dt * vn < 0.0
+            jn = dt * jnp.maximum(sign * wall_acc[:, a], 0.0)
+            jn = jn + jnp.where(crossing, jnp.maximum(-vn, 0.0), 0.0)
+            jn = jnp.where(dist < reach, jn, 0.0)
+            vt = out.at[:, a].set(0.0)
+            speed, moving = safe_norm(jnp.sum(vt * vt, axis=-1))
+            cut = jnp.minimum(speed, friction * jn)
+            factor = jnp.where(moving, cut / jnp.where(moving, speed, 1.0), 0.0)
+            out = out - factor[:, None] * vt
+    return out - v

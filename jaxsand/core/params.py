@@ -1,0 +1,246 @@
+"""Params (traced, differentiable) and Config (static, hashable), both nested per stage.
+
+Params holds every physical constant a user may fit; its leaves are traced arrays, so ``jax.grad``,
+``jax.vmap`` and ``jax.jit`` apply to all of them and changing a value never recompiles. A leaf
+is named by its path, ``"sand.friction_angle"`` (``leaf``, ``with_leaf``).
+Config holds sizes, switches and the time step: changing it recompiles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+
+class WaterParams(NamedTuple):
+    """Water (thesis sections 3.1–3.2). Scalar arrays, SI units.
+
+    density               rest density ρ0                                        [kg/m³]
+    viscosity             dynamic viscosity μ (thesis eq. 5)                     [Pa·s]
+    artificial_viscosity  Monaghan's α, the WCSPH stabiliser (dimensionless)
+    surface_tension       Becker & Teschner 2007 cohesion constant κ             [m^d/s²]
+    """
+
+    density: jnp.ndarray
+    viscosity: jnp.ndarray
+    artificial_viscosity: jnp.ndarray
+    surface_tension: jnp.ndarray
+
+
+class SandParams(NamedTuple):
+    """Sand (thesis section 3.3). Scalar arrays, SI units.
+
+    density            rest density ρ_s0 of the sand continuum                    [kg/m³]
+    friction_angle     internal friction angle φ (radians)                        (eqs. 8, 10)
+    cohesion           Mohr–Coulomb cohesion c of dry sand                        [Pa] (eq. 10)
+    yield_temperature  width of the smooth relaxation of the yield switch        [Pa]
+                       (used only where SandConfig.smooth_yield is on)
+    """
+
+    density: jnp.ndarray
+    friction_angle: jnp.ndarray
+    cohesion: jnp.ndarray
+    yield_temperature: jnp.ndarray
+
+
+class Params(NamedTuple):
+    """Every physical constant of a run: the shared ones and one record per material.
+
+    gravity      magnitude of g, along −y (2D) or −z (3D)                         [m/s²]
+    sound_speed  numerical speed of sound c0 of the Tait law (eq. 7)              [m/s]
+    damping      linear velocity damping ζ, a = −ζ v, for settling runs           [1/s]
+    water        WaterParams
+    sand         SandParams
+    """
+
+    gravity: jnp.ndarray
+    sound_speed: jnp.ndarray
+    damping: jnp.ndarray
+    water: WaterParams
+    sand: SandParams
+
+
+DEFAULTS = {
+    "gravity": 9.81,
+    "sound_speed": 30.0,
+    "damping": 0.0,
+    "water": {
+        "density": 1000.0,
+        "viscosity": 1.0e-3,
+        "artificial_viscosity": 0.05,
+        "surface_tension": 0.0,
+    },
+    "sand": {
+        "density": 1600.0,
+        "friction_angle": 0.5235987755982988,
+        "cohesion": 0.0,
+        "yield_temperature": 1.0,
+    },
+}
+_RECORDS = {"water": WaterParams, "sand": SandParams}
+
+
+def make_params(water: dict | None = None, sand: dict | None = None, **shared: float) -> Params:
+    """Params from values (float32 scalars); what is not given takes its value in DEFAULTS.
+
+    ``make_params(gravity=0.0, water={"viscosity": 0.01}, sand={"cohesion": 100.0})``.
+    """
+    given = {"": shared, "water": water or {}, "sand": sand or {}}
+    fields = {
+        "": ("gravity", "sound_speed", "damping"),
+        **{k: r._fields for k, r in _RECORDS.items()},
+    }
+    for group, values in given.items():
+        unknown = sorted(set(values) - set(fields[group]))
+        if unknown:
+            prefix = f"{group}." if group else ""
+            raise TypeError(
+                f"unknown Params fields {[prefix + u for u in unknown]}; "
+                f"known: {[prefix + f for f in fields[group]]}"
+            )
+
+    def value(group: str, name: str):
+        default = DEFAULTS[group][name] if group else DEFAULTS[name]
+        return jnp.asarray(given[group].get(name, default), dtype=jnp.float32)
+
+    records = {k: r(*[value(k, f) for f in r._fields]) for k, r in _RECORDS.items()}
+    return Params(*[value("", f) for f in fields[""]], **records)
+
+
+def leaf(params: Params, path: str):
+    """The leaf of ``params`` at ``path``, e.g. ``"sand.friction_angle"`` or ``"gravity"``."""
+    node = params
+    for part in path.split("."):
+        if not hasattr(node, "_fields") or part not in node._fields:
+            raise KeyError(f"Params has no leaf {path!r}")
+        node = getattr(node, part)
+    return node
+
+
+def with_leaf(params: Params, path: str, value) -> Params:
+    """``params`` with the leaf at ``path`` replaced by ``value`` (any array-like, traced too)."""
+    head, _, rest = path.partition(".")
+    if head not in params._fields:
+        raise KeyError(f"Params has no leaf {path!r}")
+    if rest:
+        return params._replace(**{head: with_leaf(getattr(params, head), rest, value)})
+    return params._replace(**{head: jnp.asarray(value, jnp.result_type(getattr(params, head)))})
+
+
+BACKENDS = ("numba", "jax")
+PAIR_SUMS = ("scan", "dense")
+
+
+@dataclasses.dataclass(frozen=True)
+class NeighborConfig:
+    """Sizes of the neighbor search and of the wall images.
+
+    capacity       K, neighbor slots per particle (search radius = largest h + skin)
+    cell_capacity  particles one cell of the search grid may hold
+    skin           Verlet skin [m]: lists are rebuilt once a particle moved more than skin/2
+    wall_capacity  rows of wall images (``boundary.images.find_images``): one per particle near a
+                   face, edge or corner; None allows every particle S of them (S = 3 in 2D,
+                   7 in 3D)
+    """
+
+    capacity: int = 64
+    cell_capacity: int = 32
+    skin: float = 0.0
+    wall_capacity: int | None = None
+
+    def replace(self, **changes) -> NeighborConfig:
+        return dataclasses.replace(self, **changes)
+
+
+@dataclasses.dataclass(frozen=True)
+class SandConfig:
+    """Switches of the sand stage.
+
+    enabled       the state may hold sand; False leaves the sand stage out of the compiled step
+                  (no process turns water into sand, so a scene without sand bodies never
+                  needs it)
+    smooth_yield  relax the Mohr–Coulomb switch into a sigmoid (for gradients w.r.t. c, φ)
+    """
+
+    enabled: bool = True
+    smooth_yield: bool = False
+
+    def replace(self, **changes) -> SandConfig:
+        return dataclasses.replace(self, **changes)
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Static description of a simulation: sizes, box, time step, switches.
+
+    dim              2 or 3
+    capacity         C, the number of particle slots (alive + free pool)
+    spacing          initial particle spacing Δx [m]
+    support          kernel support radius h of a particle at the initial spacing [m]
+    dt               fixed time step [s]
+    lower, upper     the domain box [m]; its faces are solid walls
+    gamma            Tait exponent (eq. 7)
+    uniform_support  every particle has the support ``support`` (no adaptive sampling): pair
+                     terms then use one kernel of that constant radius, which equals the
+                     shooting–gathering average and costs half as much
+    backend          where the pair passes run (``jaxsand.backends``): "numba", compiled parallel
+                     loops on the CPU (values; gradients from the JAX code), or "jax"; a run on
+                     an accelerator or in float64 resolves "numba" to "jax"
+    pair_sum         how the JAX pair sums run: "scan" (a loop over neighbor slots) or "dense"
+                     (one [C, K] gather)
+    neighbors        NeighborConfig
+    sand             SandConfig
+    """
+
+    dim: int
+    capacity: int
+    spacing: float
+    support: float
+    dt: float
+    lower: tuple[float, ...]
+    upper: tuple[float, ...]
+    gamma: float = 7.0
+    uniform_support: bool = True
+    backend: str = "numba"
+    pair_sum: str = "scan"
+    neighbors: NeighborConfig = NeighborConfig()
+    sand: SandConfig = SandConfig()
+
+    def __post_init__(self):
+        if self.dim not in (2, 3):
+            raise ValueError(f"Config.dim must be 2 or 3, got {self.dim}")
+        if len(self.lower) != self.dim or len(self.upper) != self.dim:
+            raise ValueError("Config.lower and Config.upper need one entry per dimension")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"Config.backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.pair_sum not in PAIR_SUMS:
+            raise ValueError(f"Config.pair_sum must be one of {PAIR_SUMS}, got {self.pair_sum!r}")
+
+    @property
+    def search_radius(self) -> float:
+        """Neighbor search radius: the largest support plus the Verlet skin."""
+        return self.support + self.neighbors.skin
+
+    @property
+    def image_rows(self) -> int:
+        """Rows of wall images: ``neighbors.wall_capacity``, or (2^d − 1) per particle slot."""
+        if self.neighbors.wall_capacity is not None:
+            return self.neighbors.wall_capacity
+        return (2**self.dim - 1) * self.capacity
+
+    @property
+    def grid_shape(self) -> tuple[int, ...]:
+        """Cells of the search grid per axis (cell edge >= search radius)."""
+        r = self.search_radius
+        return tuple(
+            max(1, int((u - l) // r)) for l, u in zip(self.lower, self.upper, strict=False)
+        )
+
+    def replace(self, **changes) -> Config:
+        """A copy with ``changes``; a dict for ``neighbors`` or ``sand`` changes those fields."""
+        for key in ("neighbors", "sand"):
+            if isinstance(changes.get(key), dict):
+                changes[key] = getattr(self, key).replace(**changes[key])
+        return dataclasses.replace(self, **changes)

@@ -1,0 +1,246 @@
+"""Pair sums over the neighbor lists, in JAX: the generic loops the pair formulas plug into.
+
+A pair formula of the index form (a *term*) reads per-particle scalars from a NamedTuple of
+arrays ``side`` at i and j and returns a scalar, or (c_x, c_v) for the vector x_ij c_x + v_ij c_v:
+
+    term(i, j, r2, vx, w, f, hbar, side, coef)                   neighbor terms
+    term(i, j, r2, w, f, hbar, z_j, z_image, side, coef)         wall-image terms
+
+with r2 = |x_ij|², vx = v_ij·x_ij, (w, f, hbar) from ``kernels.pair_kernel`` and, for an image
+j' = R x_j of j across the walls of an image row, x_ij = x_i − R x_j and z the vertical
+coordinates of j and of its image. ``neighbor_sum`` and ``image_sum`` are the JAX loops;
+``jaxsand.backends.compiled`` holds the same loops compiled, calling the same terms.
+
+``pair_sum`` is the older form for sums whose pair terms are tensors (the sand stage): it maps a
+function of row-aligned pytrees over the neighbor slots.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ..backends import PassInputs, PassLists, Term, compiled, compiled_pass
+from ..core.formula import F, formula
+from .kernels import factors, pair_distance, pair_kernel
+
+FAR = 1.0e6  # position of the padding row that empty list slots point to
+
+
+def pad(field: jnp.ndarray, fill: float) -> jnp.ndarray:
+    """Append the padding row (index C) that empty list slots point to: [C, ...] -> [C+1, ...]."""
+    row = jnp.full((1,) + field.shape[1:], fill, field.dtype)
+    return jnp.concatenate([field, row], axis=0)
+
+
+class KernelSide(NamedTuple):
+    """Per-particle kernel factors (``kernels.factors``): support h, c_w, c_f; [C+1] arrays
+    (padded), or floats under Config.uniform_support."""
+
+    h: jnp.ndarray | float
+    c_w: jnp.ndarray | float
+    c_f: jnp.ndarray | float
+
+
+def kernel_side(h: jnp.ndarray, cfg) -> KernelSide:
+    """The KernelSide of supports h [C] (``safe_support``): padded arrays, or the constants of
+    the one support under Config.uniform_support."""
+    if cfg.uniform_support:
+        return KernelSide(cfg.support, *factors(cfg.support, cfg.dim))
+    hp = pad(h, 1.0)
+    return KernelSide(hp, *factors(hp, cfg.dim))
+
+
+def _at(side: KernelSide, idx) -> tuple:
+    if isinstance(side.h, float):
+        return tuple(side)
+    return tuple(a[idx] for a in side)
+
+
+def _kernel(r, ks: KernelSide, i, j, uniform: bool):
+    return pair_kernel(r, *_at(ks, i), *_at(ks, j), uniform)
+
+
+def _pad_side(side):
+    return type(side)(*[pad(a, 0.0) for a in side])
+
+
+def _assemble(out, x_ij, v_ij):
+    """A term's output as a contribution: a scalar as it is, (c_x, c_v) as x_ij c_x + v_ij c_v."""
+    if isinstance(out, tuple):
+        cx, cv = out
+        return cx[..., None] * x_ij + cv[..., None] * v_ij
+    return out
+
+
+def _columns(fn, cols, mode: str):
+    """Σ over the columns of cols [R, K] of fn(col) ([R] indices -> [R, ...]): a scan over
+    the K columns, or all at once ("dense")."""
+    if mode == "dense":
+        return jnp.sum(fn(cols), axis=1)
+    col0 = jax.eval_shape(fn, cols[:, 0])
+    init = jnp.zeros(col0.shape, col0.dtype)
+    acc, _ = jax.lax.scan(lambda acc, col: (acc + fn(col), None), init, cols.T)
+    return acc
+
+
+def neighbor_sum(term, x, v, h, nbr, side, coef, cfg, include_self: bool = False):
+    """Σ_j term(i, j, ...) over each particle's neighbor list (and j = i, at r = 0, with
+    ``include_self``). x, v [C, d] (v is read only through vx); h [C] supports
+    (``safe_support``); nbr [C, K] (C in empty slots); side a NamedTuple of [C] arrays; coef a
+    NamedTuple of scalars. Returns [C] or [C, d] as the term is a scalar or a vector term."""
+    c = x.shape[0]
+    ks = kernel_side(h, cfg)
+    xp, vp, sp = pad(x, FAR), pad(v, 0.0), _pad_side(side)
+    i = jnp.arange(c)
+
+    def contribution(j):
+        ii = i if j.ndim == 1 else i[:, None]
+        x_ij = xp[ii] - xp[j]
+        v_ij = vp[ii] - vp[j]
+        r2 = jnp.sum(x_ij * x_ij, axis=-1)
+        vx = jnp.sum(v_ij * x_ij, axis=-1)
+        w, f, hbar = _kernel(pair_distance(r2), ks, ii, j, cfg.uniform_support)
+        return _assemble(term(ii, j, r2, vx, w, f, hbar, sp, coef), x_ij, v_ij)
+
+    total = _columns(contribution, nbr, cfg.pair_sum)
+    if include_self:
+        w, f, hbar = _kernel(jnp.zeros(c, x.dtype), ks, i, i, cfg.uniform_support)
+        zero = jnp.zeros(c, x.dtype)
+        total = total + term(i, i, zero, zero, w, f, hbar, sp, coef)
+    return total
+
+
+@formula
+def reflect(y, flip, wall):
+    """Thesis walls as mirrors: a coordinate y reflected across the face at ``wall`` where
+    flip = 1 (2 wall − y), kept where flip = 0 (exactly either way)."""
+    return flip * (F(2.0) * wall - y) + (F(1.0) - flip) * y
+
+
+def image_sum(term, x, h, nbr, images, side, coef, cfg, vector: bool = False):
+    """Σ over the wall-image rows of ``images`` of term(i, j', ...) for j' the images of i and of
+    its neighbors, added into the rows of the particles. x [C, d]; h [C]; nbr [C, K]; side, coef
+    as in ``neighbor_sum``. Returns [C], or with ``vector`` [C, d]: Σ x_ij' c_x."""
+    c = x.shape[0]
+    up = cfg.dim - 1
+    ks = kernel_side(h, cfg)
+    xp, sp = pad(x, FAR), _pad_side(side)
+    rows = images.row
+    flip = images.flip.astype(x.dtype)
+    nbr_r = pad(nbr, c)[rows]  # [M, K]; the padding row is empty
+    cols = jnp.concatenate([rows[:, None], nbr_r], axis=1)  # the particle itself first
+
+    def contribution(j):
+        ii = rows if j.ndim == 1 else rows[:, None]
+        fl = flip if j.ndim == 1 else flip[:, None]
+        wall = images.wall if j.ndim == 1 else images.wall[:, None]
+        image = reflect(xp[j], fl, wall)
+        x_ij = xp[ii] - image
+        r2 = jnp.sum(x_ij * x_ij, axis=-1)
+        w, f, hbar = _kernel(pair_distance(r2), ks, ii, j, cfg.uniform_support)
+        out = term(ii, j, r2, w, f, hbar, xp[j][..., up], image[..., up], sp, coef)
+        return out[..., None] * x_ij if vector else out
+
+    total = _columns(contribution, cols, cfg.pair_sum)
+    return jnp.zeros((c + 1,) + total.shape[1:], total.dtype).at[rows].add(total)[:c]
+
+
+def pair_sum(fn, nbr: jnp.ndarray, own, other, mode: str = "scan"):
+    """Σ_j fn(own_i, other_j) over each particle's neighbor list.
+
+    nbr [R, K]; ``own`` a pytree of [R, ...] arrays; ``other`` a pytree of [C+1, ...] arrays
+    padded with ``pad`` so that empty slots (index C) contribute zero. ``fn`` maps row-aligned
+    pytrees of [R, ...] (or [R, K, ...]) arrays to a pytree of contributions. ``mode="scan"``
+    loops over the K slots (less memory traffic on CPU); ``"dense"`` gathers all pairs at once.
+    """
+    if mode == "dense":
+        oth = jax.tree.map(lambda a: a[nbr], other)
+        own_b = jax.tree.map(lambda a: a[:, None], own)
+        return jax.tree.map(lambda a: jnp.sum(a, axis=1), fn(own_b, oth))
+
+    def body(acc, col):
+        oth = jax.tree.map(lambda a: a[col], other)
+        return jax.tree.map(jnp.add, acc, fn(own, oth)), None
+
+    col0 = jax.tree.map(
+        lambda a: jax.ShapeDtypeStruct((nbr.shape[0],) + a.shape[1:], a.dtype), other
+    )
+    init = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(fn, own, col0))
+    acc, _ = jax.lax.scan(body, init, nbr.T)
+    return acc
+
+
+class Pair(NamedTuple):
+    """Geometry of a pair, row-aligned: x_ij [.., d], r² [..], W̄, F̄ (∇W̄ = F̄ x_ij), h̄ [..]."""
+
+    x_ij: jnp.ndarray
+    r2: jnp.ndarray
+    w: jnp.ndarray
+    f: jnp.ndarray
+    h: jnp.ndarray
+
+
+def pair_geometry(x_i, x_j, h_i, h_j, cfg) -> Pair:
+    """The Pair of x_i and x_j with supports h_i, h_j (ignored under Config.uniform_support)."""
+    x_ij = x_i - x_j
+    r2 = jnp.sum(x_ij * x_ij, axis=-1)
+    r = pair_distance(r2)
+    if cfg.uniform_support:
+        ks = (cfg.support, *factors(cfg.support, cfg.dim))
+        w, f, hbar = pair_kernel(r, *ks, *ks, True)
+        return Pair(x_ij=x_ij, r2=r2, w=w, f=f, h=jnp.full_like(r2, hbar))
+    w, f, hbar = pair_kernel(r, h_i, *factors(h_i, cfg.dim), h_j, *factors(h_j, cfg.dim), False)
+    return Pair(x_ij=x_ij, r2=r2, w=w, f=f, h=hbar)
+
+
+def wall_sum(term, x, v, side, coef, walls):
+    """[C, d] term(i, a, x, v, side, coef, walls) for every particle i and axis a (the walls'
+    share of a pass, ``jaxsand.boundary.walls``). x, v [C, d]; side [C] arrays."""
+    i = jnp.arange(x.shape[0])
+    return jnp.stack([term(i, a, x, v, side, coef, walls) for a in range(x.shape[1])], axis=-1)
+
+
+def _reference(terms: tuple[Term, ...]):
+    """The JAX loops of a pass: the sum of its terms."""
+
+    def run(inputs: PassInputs, lists: PassLists, cfg):
+        v = jnp.zeros_like(inputs.x) if inputs.v is None else inputs.v
+        x, h, side, coef = inputs.x, inputs.h, inputs.side, inputs.coef
+        total = None
+        for t in terms:
+            if t.loop == "neighbors":
+                out = neighbor_sum(t.fn, x, v, h, lists.nbr, side, coef, cfg, t.include_self)
+            elif t.loop == "images":
+                out = image_sum(t.fn, x, h, lists.nbr, lists.images, side, coef, cfg, t.vector)
+            else:
+                out = wall_sum(t.fn, x, v, side, coef, lists.walls)
+            total = out if total is None else total + out
+        return total
+
+    return run
+
+
+def kernel_rows(h, cfg) -> jnp.ndarray:
+    """[C, 3] the kernel factors (h, c_w, c_f) of every particle, as the compiled loops read them
+    (the one support on every row under Config.uniform_support). h [C] (``safe_support``)."""
+    if cfg.uniform_support:
+        h = jnp.full_like(h, cfg.support)
+    return jnp.stack([h, *factors(h, cfg.dim)], axis=1)
+
+
+def pair_pass(*terms: Term):
+    """A pass: the sum of ``terms`` (``jaxsand.backends.Term``), ``f(PassInputs, PassLists, cfg)``
+    -> [C] or [C, d], run by the compiled loops or by these JAX loops as the Config's backend says
+    (``jaxsand.backends.compiled_pass``)."""
+    vector = terms[0].vector
+    if any(t.vector != vector for t in terms):
+        raise ValueError("the terms of one pass are all scalar or all vector terms")
+
+    def forward(inputs, lists, cfg):
+        kc = kernel_rows(inputs.h, cfg)
+        return compiled.run_terms(terms, inputs, lists, kc, cfg, vector)
+
+    return compiled_pass(_reference(terms), forward)

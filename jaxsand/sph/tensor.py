@@ -1,0 +1,67 @@
+"""Small tensor algebra on [..., d, d] and [..., d] arrays, d = 2 or 3, NaN-safe."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+TINY = 1.0e-24  # squared norms below this count as zero (double-where guard of sqrt and 1/x)
+
+
+def eye(dim: int, dtype) -> jnp.ndarray:
+    return jnp.eye(dim, dtype=dtype)
+
+
+def trace(a: jnp.ndarray) -> jnp.ndarray:
+    return jnp.trace(a, axis1=-2, axis2=-1)
+
+
+def det(a: jnp.ndarray) -> jnp.ndarray:
+    """Determinant of [..., d, d] (d = 2, 3) as a polynomial: finite gradient where singular."""
+    if a.shape[-1] == 2:
+        return a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
+    return (
+        a[..., 0, 0] * (a[..., 1, 1] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 1])
+        - a[..., 0, 1] * (a[..., 1, 0] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 0])
+        + a[..., 0, 2] * (a[..., 1, 0] * a[..., 2, 1] - a[..., 1, 1] * a[..., 2, 0])
+    )
+
+
+def safe_norm(sq: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(sqrt(sq), sq > TINY) with a double where, so that the gradient at sq = 0 is finite (0)."""
+    pos = sq > TINY
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0), pos
+
+
+def cross(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
+    """a × b: [..., 3] in 3D; in 2D the scalar a_x b_y − a_y b_x [...]."""
+    if a.shape[-1] == 2:
+        return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return jnp.cross(a, b)
+
+
+def omega_cross(omega: jnp.ndarray, r: jnp.ndarray) -> jnp.ndarray:
+    """ω × r: ω, r [..., 3] in 3D; in 2D ω is a scalar [...] and ω × r = ω (−r_y, r_x)."""
+    if r.shape[-1] == 2:
+        return omega[..., None] * jnp.stack([-r[..., 1], r[..., 0]], axis=-1)
+    return jnp.cross(omega, r)
+
+
+def deviator(a: jnp.ndarray) -> jnp.ndarray:
+    """Deviatoric part a − (tr a / d) I of [..., d, d]."""
+    d = a.shape[-1]
+    return a - (trace(a) / d)[..., None, None] * eye(d, a.dtype)
+
+
+def rotate(r: jnp.ndarray, rotation: jnp.ndarray) -> jnp.ndarray:
+    """Rotate r [..., d] by the rotation vector θ = ω Δt ([...] in 2D, [..., 3] in 3D), exactly
+    (Rodrigues: r + (sin θ/θ) θ×r + (2 sin²(θ/2)/θ²) θ×(θ×r)), NaN-safe at θ = 0."""
+    if r.shape[-1] == 2:
+        c, s = jnp.cos(rotation), jnp.sin(rotation)
+        return jnp.stack([c * r[..., 0] - s * r[..., 1], s * r[..., 0] + c * r[..., 1]], axis=-1)
+    t2 = jnp.sum(rotation * rotation, axis=-1)
+    small = t2 < 1.0e-8
+    t = jnp.sqrt(jnp.where(small, 1.0, t2))
+    a = jnp.where(small, 1.0 - t2 / 6.0, jnp.sin(t) / t)
+    b = jnp.where(small, 0.5 - t2 / 24.0, 2.0 * jnp.sin(0.5 * t) ** 2 / (t * t))
+    wr = jnp.cross(rotation, r)
+    return r + a[..., None] * wr + b[..., None] * jnp.cross(rotation, wr)
