@@ -84,14 +84,15 @@ def _formulas() -> tuple[dict, str]:
 
 
 @functools.cache
-def specialise(template, term, uniform: bool):
-    """``template`` compiled with ``term`` (a registered formula) as its term and UNIFORM
-    (Config.uniform_support) as a constant: a parallel loop cached on disk under the names of
-    both and the hash of the formulas."""
+def specialise(template, term, uniform: bool, vector: bool = False):
+    """``template`` compiled with ``term`` (a registered formula) as its term, and UNIFORM
+    (Config.uniform_support) and VECTOR (a vector term) as constants: a parallel loop cached on
+    disk under the names of both and the hash of the formulas."""
     compiled, digest = _formulas()
-    ns = {**template.__globals__, **compiled, "term": compiled[term.__name__], "UNIFORM": uniform}
+    ns = {**template.__globals__, **compiled, "term": compiled[term.__name__]}
+    ns.update(UNIFORM=uniform, VECTOR=vector)
     fn = types.FunctionType(template.__code__, ns, template.__name__)
-    kind = "uniform" if uniform else "mixed"
+    kind = ("uniform" if uniform else "mixed") + ("_vector" if vector else "")
     fn.__qualname__ = f"{template.__name__}_{term.__name__}_{kind}_{digest}"
     return numba.njit(parallel=True, **_JIT)(fn)
 
@@ -198,29 +199,13 @@ def neighbor_vector_sum(x, v, kc, nbr, side, coef, include_self):
     return out
 
 
-def image_scalar_sum(x, kc, nbr, row, flip, wall, side, coef, up):
-    """[C] Σ over the image rows m of term(i, j', r2, w, f, hbar, z_j, z_j', side, coef) for j'
-    the reflections (``reflect``, across the faces of row m) of i and of its neighbors j."""
+def image_sum(x, kc, nbr, row, flip, wall, side, coef, up):
+    """[C, 1] Σ over the image rows m of c = term(i, j', r2, w, f, hbar, z_j, z_j', side, coef)
+    for j' the reflections (``reflect``, across the faces of row m) of i and of its neighbors j;
+    [C, 3] Σ x_ij' c under VECTOR."""
     n = x.shape[0]
-    per_row = np.zeros((row.shape[0], 1), _F)
-    for m in numba.prange(row.shape[0]):
-        i = row[m]
-        if i >= n:
-            continue
-        total = _F(0.0)
-        for k in range(-1, _list_length(nbr, i, n)):
-            j = i if k < 0 else nbr[i, k]
-            _, _, _, r2, w, f, hbar, z_j, z_im = _image(x, kc, flip, wall, m, i, j, UNIFORM, up)
-            total += term(i, j, r2, w, f, hbar, z_j, z_im, side, coef)
-        per_row[m, 0] = total
-    return _scatter(np.zeros((n, 1), _F), row, per_row)[:, 0]
-
-
-def image_vector_sum(x, kc, nbr, row, flip, wall, side, coef, up):
-    """[C, 3] Σ over the image rows of x_ij' c_x, c_x = term(i, j', ...) as in
-    ``image_scalar_sum``."""
-    n = x.shape[0]
-    per_row = np.zeros((row.shape[0], 3), _F)
+    width = 3 if VECTOR else 1
+    per_row = np.zeros((row.shape[0], width), _F)
     for m in numba.prange(row.shape[0]):
         i = row[m]
         if i >= n:
@@ -232,11 +217,16 @@ def image_vector_sum(x, kc, nbr, row, flip, wall, side, coef, up):
                 x, kc, flip, wall, m, i, j, UNIFORM, up
             )
             c = term(i, j, r2, w, f, hbar, z_j, z_im, side, coef)
-            a0 += c * dx0
-            a1 += c * dx1
-            a2 += c * dx2
-        per_row[m, 0], per_row[m, 1], per_row[m, 2] = a0, a1, a2
-    return _scatter(np.zeros((n, 3), _F), row, per_row)
+            if VECTOR:
+                a0 += c * dx0
+                a1 += c * dx1
+                a2 += c * dx2
+            else:
+                a0 += c
+        per_row[m, 0] = a0
+        if VECTOR:
+            per_row[m, 1], per_row[m, 2] = a1, a2
+    return _scatter(np.zeros((n, width), _F), row, per_row)
 
 
 def wall_sum(x, v, side, coef, walls, dim):
@@ -260,11 +250,11 @@ def run_terms(terms, inputs, lists, kc, cfg, vector: bool):
         template = {
             ("neighbors", False): neighbor_scalar_sum,
             ("neighbors", True): neighbor_vector_sum,
-            ("images", False): image_scalar_sum,
-            ("images", True): image_vector_sum,
+            ("images", False): image_sum,
+            ("images", True): image_sum,
             ("walls", True): wall_sum,
         }[t.loop, t.vector]
-        loops.append((t, specialise(template, t.fn, uniform)))
+        loops.append((t, specialise(template, t.fn, uniform, t.vector)))
 
     def host(inputs, lists, kc):
         x = as3(inputs.x)
@@ -282,6 +272,7 @@ def run_terms(terms, inputs, lists, kc, cfg, vector: bool):
                     im = lists.images
                     flip = as3(np.asarray(im.flip).astype(_F))
                     out = loop(x, kc, nbr, np.asarray(im.row), flip, as3(im.wall), side, coef, up)
+                    out = out if t.vector else out[:, 0]
                 else:
                     walls = type(lists.walls)(*[np.asarray(a, _F) for a in lists.walls])
                     out = loop(x, v, side, coef, walls, dim)

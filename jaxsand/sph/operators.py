@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from ..core.formula import formula
 from ..core.params import Config
-from .pairs import FAR, pad, pair_geometry, pair_sum
+from .pairs import geometric_sum
 from .tensor import det, eye, trace
 
 # Fallback of the kernel-gradient correction: the corrected gradient uses L = B⁻¹ only where
@@ -57,32 +57,24 @@ def corrected_gradient(x, field, h, vol, nbr, cfg: Config) -> jnp.ndarray:
     """(∇f)_i = (Σ_j V_j (f_j − f_i) ⊗ ∇W̄_ij) L_i, (∇f)_ab = ∂f_a/∂x_b, L_i from
     ``correction_matrix``. x [C, d]; field [C, m]; h, vol [C] (V_j = 0 leaves j out);
     nbr [C, K]. Returns [C, m, d]."""
-    own = (x, field, h)
-    other = (pad(x, FAR), pad(field, 0.0), pad(h, 1.0), pad(vol, 0.0))
 
-    def term(o, t):
-        x_i, f_i, h_i = o
-        x_j, f_j, h_j, vol_j = t
-        g = pair_geometry(x_i, x_j, h_i, h_j, cfg)
+    def term(g, f_i, other_j):
+        f_j, vol_j = other_j
         grad = gradient_weight(vol_j, g.f)[..., None] * g.x_ij  # V_j ∇W̄_ij
         df = f_j - f_i
         return df[..., :, None] * grad[..., None, :], (-g.x_ij)[..., :, None] * grad[..., None, :]
 
-    g_raw, b = pair_sum(term, nbr, own, other, cfg.pair_sum)
+    g_raw, b = geometric_sum(term, x, h, field, (field, vol), nbr, cfg)
     return g_raw @ correction_matrix(b)
 
 
 def symmetric_divergence(x, h, a, mass, nbr, cfg: Config) -> jnp.ndarray:
     """(∇·A)_i = Σ_j m_j (A_i + A_j) ∇W̄_ij, antisymmetric pair by pair. x [C, d]; h, mass [C]
     (m_j = 0 leaves j out); a [C, d, d] (e.g. σ/ρ²); nbr [C, K]. Returns [C, d]."""
-    own = (x, h, a)
-    other = (pad(x, FAR), pad(h, 1.0), pad(mass, 0.0), pad(a, 0.0))
 
-    def term(o, t):
-        x_i, h_i, a_i = o
-        x_j, h_j, m_j, a_j = t
-        g = pair_geometry(x_i, x_j, h_i, h_j, cfg)
+    def term(g, a_i, other_j):
+        m_j, a_j = other_j
         grad = divergence_weight(m_j, g.f)[..., None] * g.x_ij
         return jnp.einsum("...ab,...b->...a", a_i + a_j, grad)
 
-    return pair_sum(term, nbr, own, other, cfg.pair_sum)
+    return geometric_sum(term, x, h, a, (mass, a), nbr, cfg)

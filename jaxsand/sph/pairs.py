@@ -173,6 +173,20 @@ def pair_sum(fn, nbr: jnp.ndarray, own, other, mode: str = "scan"):
     return acc
 
 
+def geometric_sum(fn, x, h, own, other, nbr, cfg):
+    """Σ_j fn(g, own_i, other_j) over each particle's neighbor list, with g the ``Pair`` of i and
+    j. x [C, d]; h [C] supports; own, other pytrees of [C, ...] arrays (other is padded here with
+    zeros, so empty slots contribute nothing where fn is proportional to a field of other);
+    nbr [C, K]."""
+    other_p = jax.tree.map(lambda a: pad(a, 0.0), other)
+
+    def term(o, t):
+        (x_i, h_i, own_i), (x_j, h_j, other_j) = o, t
+        return fn(pair_geometry(x_i, x_j, h_i, h_j, cfg), own_i, other_j)
+
+    return pair_sum(term, nbr, (x, h, own), (pad(x, FAR), pad(h, 1.0), other_p), cfg.pair_sum)
+
+
 class Pair(NamedTuple):
     """Geometry of a pair, row-aligned: x_ij [.., d], r² [..], W̄, F̄ (∇W̄ = F̄ x_ij), h̄ [..]."""
 

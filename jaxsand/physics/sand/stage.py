@@ -32,7 +32,7 @@ from ...core.params import Config, Params
 from ...core.state import SAND, State
 from ...sph.kernels import w as kernel_w
 from ...sph.operators import corrected_gradient, symmetric_divergence
-from ...sph.pairs import FAR, pad, pair_geometry, pair_sum
+from ...sph.pairs import geometric_sum
 from .. import water
 from .clusters import rigid_clusters
 from .law import (
@@ -102,19 +102,14 @@ def pressure_acceleration(state: State, nbr, rho, p, cfg: Config) -> PressureTer
     m_sand = jnp.where(sand, state.mass, 0.0)
     vol = m_sand / rho_safe
     h = jnp.where(sand, state.h, 1.0)
-    own = (state.x, h, q)
-    other = (pad(state.x, FAR), pad(state.h, 1.0), pad(m_sand, 0.0), pad(q, 0.0),
-             pad(vol, 0.0), pad(p, 0.0))  # fmt: skip
 
-    def term(o, t):
-        x_i, h_i, q_i = o
-        x_j, h_j, m_j, q_j, vol_j, p_j = t
-        g = pair_geometry(x_i, x_j, h_i, h_j, cfg)
+    def term(g, q_i, other_j):
+        m_j, q_j, vol_j, p_j = other_j
         acc = water.pressure_acceleration(g.f, q_i, q_j, m_j)[..., None] * g.x_ij
         weight = shepard_weight(vol_j, g.w)
         return acc, weight * p_j, weight
 
-    acc, num, den = pair_sum(term, nbr, own, other, cfg.pair_sum)
+    acc, num, den = geometric_sum(term, state.x, h, q, (m_sand, q, vol, p), nbr, cfg)
     self_w = shepard_weight(vol, kernel_w(0.0, h, cfg.dim))
     den = den + self_w
     p_bar = (num + self_w * p) / jnp.where(den > 0, den, 1.0)

@@ -3,9 +3,9 @@
 This is the edge where user input is validated, once: every bad input raises ``SceneError``
 with a message that names the key and the values it allows. Units are SI throughout.
 
-Sampling: one global lattice of cell centres ``lower + (i + 0.5)·spacing`` covers the domain;
-each lattice point goes to the first body that contains it (faces included), so bodies never
-overlap. Every particle gets the support h = support·spacing and the mass
+Sampling (``bodies``): one global lattice of cell centres ``lower + (i + 0.5)·spacing`` covers
+the domain; each lattice point goes to the first body that contains it (faces included), so
+bodies never overlap. Every particle gets the support h = support·spacing and the mass
 m = ρ0 / Σ_k W(|k|·spacing, h), the sum over all lattice offsets k (origin included), so the
 density summation of an interior particle of the initial lattice gives ρ0 exactly.
 """
@@ -16,14 +16,14 @@ import math
 import sys
 from importlib.resources import files
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
 
-from .backends import resolve
-from .boundary.images import face_sets
-from .core.params import (
+from ..backends import resolve
+from ..boundary.images import face_sets
+from ..core.params import (
     BACKENDS,
     PAIR_SUMS,
     Config,
@@ -32,9 +32,10 @@ from .core.params import (
     SandConfig,
     make_params,
 )
-from .core.state import SAND, WATER, State, empty_state
-from .sph import kernels
-from .sph.timestep import stable_dt
+from ..core.state import SAND, State, empty_state
+from ..sph.timestep import stable_dt
+from .bodies import lattice_density, parse_bodies, sample
+from .table import SceneError, Table, check_box
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -59,20 +60,8 @@ _SECTIONS = {
     "neighbors": ("capacity", "cell_capacity", "skin", "wall_capacity", "backend", "pair_sum"),
     "output": ("formats", "preview"),
 }
-_SHAPES = {
-    "box": ("lower", "upper"),
-    "sphere": ("center", "radius"),
-    "cylinder": ("center", "radius", "height"),
-}
-_MATERIALS = {"water": WATER, "sand": SAND}
 _FORMATS = ("npz", "vtk")
 _DEFAULT_SUPPORT = {2: 3.0, 3: 2.0}  # kernel support radius in spacings
-_AXES = "xyz"
-_REQUIRED = object()
-
-
-class SceneError(ValueError):
-    """A scene file or dict is malformed; the message names the key and what it allows."""
 
 
 class Scene(NamedTuple):
@@ -100,92 +89,6 @@ class Scene(NamedTuple):
     name: str
 
 
-class _Table:
-    """One table of the scene with typed, validated getters; unknown keys are rejected."""
-
-    def __init__(self, label: str, data: Any, allowed: tuple[str, ...]):
-        if not isinstance(data, dict):
-            raise SceneError(f"{label} must be a table, got {data!r}")
-        unknown = [k for k in data if k not in allowed]
-        if unknown:
-            raise SceneError(
-                f"{label} has unknown key {unknown[0]!r}; allowed keys: {', '.join(allowed)}"
-            )
-        self.label, self.data = label, data
-
-    def raw(self, key: str, default):
-        """The value of ``key`` as given, or ``default`` (a missing required key is an error)."""
-        if key in self.data:
-            return self.data[key]
-        if default is _REQUIRED:
-            raise SceneError(f"{self.label} {key} is required")
-        return default
-
-    def fail(self, key: str, what: str) -> SceneError:
-        return SceneError(f"{self.label} {key} {what}")
-
-    def number(self, key: str, default=_REQUIRED, *, positive=False, nonnegative=False):
-        value = self.raw(key, default)
-        if value is None:
-            return None
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise self.fail(key, f"must be a number, got {value!r}")
-        if not math.isfinite(value):
-            raise self.fail(key, f"must be finite, got {value!r}")
-        if positive and value <= 0:
-            raise self.fail(key, f"must be > 0, got {value!r}")
-        if nonnegative and value < 0:
-            raise self.fail(key, f"must be >= 0, got {value!r}")
-        return float(value)
-
-    def integer(self, key: str, default=_REQUIRED, *, positive=False):
-        value = self.raw(key, default)
-        if value is None:
-            return None
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise self.fail(key, f"must be an integer, got {value!r}")
-        if positive and value <= 0:
-            raise self.fail(key, f"must be > 0, got {value!r}")
-        return value
-
-    def vector(self, key: str, dim: int, default=_REQUIRED) -> np.ndarray:
-        value = self.raw(key, default)
-        ok = isinstance(value, (list, tuple)) and len(value) == dim
-        ok = ok and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in value)
-        if not ok:
-            raise self.fail(key, f"must be a list of {dim} numbers (one per axis), got {value!r}")
-        out = np.asarray(value, dtype=np.float64)
-        if not np.all(np.isfinite(out)):
-            raise self.fail(key, f"must be finite, got {value!r}")
-        return out
-
-    def boolean(self, key: str, default=_REQUIRED) -> bool:
-        value = self.raw(key, default)
-        if not isinstance(value, bool):
-            raise self.fail(key, f"must be true or false, got {value!r}")
-        return value
-
-    def choice(self, key: str, allowed: tuple[str, ...], default=_REQUIRED) -> str:
-        value = self.raw(key, default)
-        if value not in allowed:
-            raise self.fail(
-                key, f"must be one of {', '.join(repr(a) for a in allowed)}, got {value!r}"
-            )
-        return value
-
-
-class _Body(NamedTuple):
-    """A validated body: which slots of the lattice it may claim and what they become."""
-
-    label: str
-    kind: int
-    shape: str
-    lower: np.ndarray  # bounding box [d]
-    upper: np.ndarray
-    geometry: dict  # shape parameters
-    velocity: np.ndarray  # [d]
-
-
 def load_scene(source: str | Path | dict) -> Scene:
     """Read and validate a scene: a TOML file path (str, Path or importlib Traversable) or a dict.
 
@@ -210,7 +113,7 @@ def load_scene(source: str | Path | dict) -> Scene:
 def _build(data: dict, default_name: str) -> Scene:
     """Validate the parsed scene ``data`` and assemble Config, Params and the initial State."""
     name = _check_top_level(data, default_name)
-    tables = {s: _Table(f"[{s}]", data.get(s, {}), keys) for s, keys in _SECTIONS.items()}
+    tables = {s: Table(f"[{s}]", data.get(s, {}), keys) for s, keys in _SECTIONS.items()}
     dom, tim, wat, snd, nbr, out = (tables[s] for s in _SECTIONS)
 
     dim, lower, upper, spacing, support = _domain(dom)
@@ -254,8 +157,8 @@ def _build(data: dict, default_name: str) -> Scene:
         raise out.fail("formats", f"must be a list drawn from {list(_FORMATS)}, got {formats!r}")
     output = {"formats": list(dict.fromkeys(formats)), "preview": out.boolean("preview", True)}
 
-    bodies = _bodies(data.get("body"), dim, lower, upper)
-    x, v, kind = _sample(bodies, lower, upper, spacing)
+    bodies = parse_bodies(data.get("body"), dim, lower, upper)
+    x, v, kind = sample(bodies, lower, upper, spacing)
     n = x.shape[0]
     capacity = dom.integer("capacity", None, positive=True)
     if capacity is None:
@@ -339,23 +242,13 @@ def _check_top_level(data: dict, default_name: str) -> str:
     return name
 
 
-def _check_box(label: str, lower, upper) -> None:
-    """Raise SceneError unless lower < upper on every axis of the box named ``label``."""
-    for a, (lo, hi) in enumerate(zip(lower, upper, strict=True)):
-        if lo >= hi:
-            raise SceneError(
-                f"{label} lower must be < upper on every axis; on {_AXES[a]}: "
-                f"lower {lo:g} >= upper {hi:g}"
-            )
-
-
-def _domain(dom: _Table):
+def _domain(dom: Table):
     """[domain] -> (dim, lower [d], upper [d], spacing, support radius h [m])."""
     dim = dom.integer("dim")
     if dim not in (2, 3):
         raise dom.fail("dim", f"must be 2 or 3, got {dim}")
     lower, upper = dom.vector("lower", dim), dom.vector("upper", dim)
-    _check_box("[domain]", lower, upper)
+    check_box("[domain]", lower, upper)
     spacing = dom.number("spacing", positive=True)
     if np.any(upper - lower < spacing):
         raise dom.fail("spacing", f"({spacing:g} m) is larger than the domain {upper - lower}")
@@ -393,114 +286,3 @@ def _search_sizes(cfg: Config, neighbor_capacity: int | None, cell_capacity: int
         mean = float(np.prod(edge))
         cell_capacity = max(math.ceil(SIZE_HEADROOM * mean), lattice_max) + CELL_SLACK
     return cfg.replace(neighbors={"capacity": neighbor_capacity, "cell_capacity": cell_capacity})
-
-
-def lattice_density(spacing: float, support: float, dim: int) -> float:
-    """Σ_k W(|k|·spacing, h) over the lattice offsets k (origin included) [1/m^d].
-
-    A particle of mass m = ρ0 / Σ_k W in the interior of the initial lattice has summation
-    density (eq. 6) ρ0.
-    """
-    r = math.ceil(support / spacing)
-    k = np.arange(-r, r + 1)
-    offsets = np.stack(np.meshgrid(*[k] * dim, indexing="ij"), axis=-1).reshape(-1, dim)
-    dist = np.linalg.norm(offsets * spacing, axis=-1)
-    return float(np.sum(np.asarray(kernels.w(dist, support, dim), dtype=np.float64)))
-
-
-def _bodies(raw, dim: int, lower: np.ndarray, upper: np.ndarray) -> list[_Body]:
-    """Validate the [[body]] tables (shape, material, extents inside the domain)."""
-    if raw is None or raw == []:
-        raise SceneError("no bodies: add at least one [[body]] table (material, shape, ...)")
-    if not isinstance(raw, list):
-        raise SceneError("[[body]] must be an array of tables: write [[body]] once per body")
-    tol = 1e-9 * float(np.max(upper - lower))
-    bodies = []
-    for i, entry in enumerate(raw, start=1):
-        label = f"[[body]] {i}"
-        if not isinstance(entry, dict):
-            raise SceneError(f"{label} must be a table, got {entry!r}")
-        shape = entry.get("shape")
-        if shape == "mesh":
-            raise SceneError(
-                f"{label} shape 'mesh': mesh bodies are not supported yet; "
-                f"use one of {', '.join(repr(s) for s in _SHAPES)}"
-            )
-        if shape not in _SHAPES:
-            raise SceneError(
-                f"{label} shape must be one of {', '.join(repr(s) for s in _SHAPES)}, got {shape!r}"
-            )
-        table = _Table(
-            f"{label} ({shape})", entry, ("material", "shape", "velocity") + _SHAPES[shape]
-        )
-        kind = _MATERIALS[table.choice("material", tuple(_MATERIALS))]
-        velocity = table.vector("velocity", dim, [0.0] * dim)
-        if shape == "box":
-            lo, hi = table.vector("lower", dim), table.vector("upper", dim)
-            _check_box(table.label, lo, hi)
-            geometry = {"lower": lo, "upper": hi}
-        else:
-            center = table.vector("center", dim)
-            radius = table.number("radius", positive=True)
-            geometry = {"center": center, "radius": radius}
-            if shape == "sphere":
-                lo, hi = center - radius, center + radius
-            else:
-                height = table.number("height", positive=True)
-                geometry["height"] = height
-                lo, hi = center - radius, center + radius
-                lo[-1], hi[-1] = center[-1], center[-1] + height
-        for a in range(dim):
-            if lo[a] < lower[a] - tol or hi[a] > upper[a] + tol:
-                raise SceneError(
-                    f"{table.label} reaches outside the domain on axis {_AXES[a]}: it spans "
-                    f"[{lo[a]:g}, {hi[a]:g}], the domain [{lower[a]:g}, {upper[a]:g}]"
-                )
-        bodies.append(_Body(table.label, kind, shape, lo, hi, geometry, velocity))
-    return bodies
-
-
-def _contains(body: _Body, p: np.ndarray, tol: float) -> np.ndarray:
-    """[P] bool: which points p [P, d] lie in the body (closed, with tolerance tol)."""
-    g = body.geometry
-    if body.shape == "box":
-        return np.all((p >= g["lower"] - tol) & (p <= g["upper"] + tol), axis=-1)
-    if body.shape == "sphere":
-        return np.linalg.norm(p - g["center"], axis=-1) <= g["radius"] + tol
-    # cylinder: axis along gravity (the last axis); in 2D this is a box
-    radial = np.linalg.norm(p[:, :-1] - g["center"][:-1], axis=-1)
-    z = p[:, -1] - g["center"][-1]
-    return (radial <= g["radius"] + tol) & (z >= -tol) & (z <= g["height"] + tol)
-
-
-def _sample(bodies: list[_Body], lower: np.ndarray, upper: np.ndarray, spacing: float):
-    """Particles of the bodies on the global lattice of cell centres; first body wins.
-
-    Returns x [n, d], v [n, d], kind [n]. Only the lattice points inside each body's bounding
-    box are visited.
-    """
-    dim = lower.shape[0]
-    n_axis = np.floor((upper - lower) / spacing + 1e-6).astype(np.int64)
-    taken = np.zeros(int(np.prod(n_axis)), dtype=bool)
-    tol = 1e-6 * spacing
-    xs, vs, kinds = [], [], []
-    for body in bodies:
-        i_lo = np.maximum(np.ceil((body.lower - lower) / spacing - 0.5 - 1e-6), 0).astype(np.int64)
-        i_hi = np.minimum(np.floor((body.upper - lower) / spacing - 0.5 + 1e-6), n_axis - 1)
-        ranges = [np.arange(i_lo[a], i_hi[a] + 1, dtype=np.int64) for a in range(dim)]
-        idx = np.stack(np.meshgrid(*ranges, indexing="ij"), axis=-1).reshape(-1, dim)
-        p = lower + (idx + 0.5) * spacing
-        inside = _contains(body, p, tol)
-        flat = np.ravel_multi_index(tuple(idx[inside].T), tuple(n_axis))
-        fresh = ~taken[flat]
-        flat = flat[fresh]
-        if flat.size == 0:
-            raise SceneError(
-                f"{body.label} holds no particles: it is smaller than the spacing ({spacing:g} m) "
-                "or covered by bodies listed before it"
-            )
-        taken[flat] = True
-        xs.append(p[inside][fresh])
-        vs.append(np.broadcast_to(body.velocity, (flat.size, dim)))
-        kinds.append(np.full(flat.size, body.kind, dtype=np.int32))
-    return np.concatenate(xs), np.concatenate(vs), np.concatenate(kinds)

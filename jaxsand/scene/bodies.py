@@ -1,0 +1,146 @@
+"""Bodies of a scene and their sampling on the scene's lattice.
+
+One global lattice of cell centres ``lower + (i + 0.5)·spacing`` covers the domain; each lattice
+point goes to the first body that contains it (faces included), so bodies never overlap.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from ..core.state import SAND, WATER
+from ..sph import kernels
+from .table import AXES, SceneError, Table, check_box
+
+SHAPES = {
+    "box": ("lower", "upper"),
+    "sphere": ("center", "radius"),
+    "cylinder": ("center", "radius", "height"),
+}
+MATERIALS = {"water": WATER, "sand": SAND}
+
+
+class Body(NamedTuple):
+    """A validated body: which slots of the lattice it may claim and what they become."""
+
+    label: str
+    kind: int
+    shape: str
+    lower: np.ndarray  # bounding box [d]
+    upper: np.ndarray
+    geometry: dict  # shape parameters
+    velocity: np.ndarray  # [d]
+
+
+def lattice_density(spacing: float, support: float, dim: int) -> float:
+    """Σ_k W(|k|·spacing, h) over the lattice offsets k (origin included) [1/m^d].
+
+    A particle of mass m = ρ0 / Σ_k W in the interior of the initial lattice has summation
+    density (eq. 6) ρ0.
+    """
+    r = math.ceil(support / spacing)
+    k = np.arange(-r, r + 1)
+    offsets = np.stack(np.meshgrid(*[k] * dim, indexing="ij"), axis=-1).reshape(-1, dim)
+    dist = np.linalg.norm(offsets * spacing, axis=-1)
+    return float(np.sum(np.asarray(kernels.w(dist, support, dim), dtype=np.float64)))
+
+
+def parse_bodies(raw, dim: int, lower: np.ndarray, upper: np.ndarray) -> list[Body]:
+    """Validate the [[body]] tables (shape, material, extents inside the domain)."""
+    if raw is None or raw == []:
+        raise SceneError("no bodies: add at least one [[body]] table (material, shape, ...)")
+    if not isinstance(raw, list):
+        raise SceneError("[[body]] must be an array of tables: write [[body]] once per body")
+    tol = 1e-9 * float(np.max(upper - lower))
+    bodies = []
+    for i, entry in enumerate(raw, start=1):
+        label = f"[[body]] {i}"
+        if not isinstance(entry, dict):
+            raise SceneError(f"{label} must be a table, got {entry!r}")
+        shape = entry.get("shape")
+        if shape == "mesh":
+            raise SceneError(
+                f"{label} shape 'mesh': mesh bodies are not supported yet; "
+                f"use one of {', '.join(repr(s) for s in SHAPES)}"
+            )
+        if shape not in SHAPES:
+            raise SceneError(
+                f"{label} shape must be one of {', '.join(repr(s) for s in SHAPES)}, got {shape!r}"
+            )
+        table = Table(
+            f"{label} ({shape})", entry, ("material", "shape", "velocity") + SHAPES[shape]
+        )
+        kind = MATERIALS[table.choice("material", tuple(MATERIALS))]
+        velocity = table.vector("velocity", dim, [0.0] * dim)
+        if shape == "box":
+            lo, hi = table.vector("lower", dim), table.vector("upper", dim)
+            check_box(table.label, lo, hi)
+            geometry = {"lower": lo, "upper": hi}
+        else:
+            center = table.vector("center", dim)
+            radius = table.number("radius", positive=True)
+            geometry = {"center": center, "radius": radius}
+            if shape == "sphere":
+                lo, hi = center - radius, center + radius
+            else:
+                height = table.number("height", positive=True)
+                geometry["height"] = height
+                lo, hi = center - radius, center + radius
+                lo[-1], hi[-1] = center[-1], center[-1] + height
+        for a in range(dim):
+            if lo[a] < lower[a] - tol or hi[a] > upper[a] + tol:
+                raise SceneError(
+                    f"{table.label} reaches outside the domain on axis {AXES[a]}: it spans "
+                    f"[{lo[a]:g}, {hi[a]:g}], the domain [{lower[a]:g}, {upper[a]:g}]"
+                )
+        bodies.append(Body(table.label, kind, shape, lo, hi, geometry, velocity))
+    return bodies
+
+
+def _contains(body: Body, p: np.ndarray, tol: float) -> np.ndarray:
+    """[P] bool: which points p [P, d] lie in the body (closed, with tolerance tol)."""
+    g = body.geometry
+    if body.shape == "box":
+        return np.all((p >= g["lower"] - tol) & (p <= g["upper"] + tol), axis=-1)
+    if body.shape == "sphere":
+        return np.linalg.norm(p - g["center"], axis=-1) <= g["radius"] + tol
+    # cylinder: axis along gravity (the last axis); in 2D this is a box
+    radial = np.linalg.norm(p[:, :-1] - g["center"][:-1], axis=-1)
+    z = p[:, -1] - g["center"][-1]
+    return (radial <= g["radius"] + tol) & (z >= -tol) & (z <= g["height"] + tol)
+
+
+def sample(bodies: list[Body], lower: np.ndarray, upper: np.ndarray, spacing: float):
+    """Particles of the bodies on the global lattice of cell centres; first body wins.
+
+    Returns x [n, d], v [n, d], kind [n]. Only the lattice points inside each body's bounding
+    box are visited.
+    """
+    dim = lower.shape[0]
+    n_axis = np.floor((upper - lower) / spacing + 1e-6).astype(np.int64)
+    taken = np.zeros(int(np.prod(n_axis)), dtype=bool)
+    tol = 1e-6 * spacing
+    xs, vs, kinds = [], [], []
+    for body in bodies:
+        i_lo = np.maximum(np.ceil((body.lower - lower) / spacing - 0.5 - 1e-6), 0).astype(np.int64)
+        i_hi = np.minimum(np.floor((body.upper - lower) / spacing - 0.5 + 1e-6), n_axis - 1)
+        ranges = [np.arange(i_lo[a], i_hi[a] + 1, dtype=np.int64) for a in range(dim)]
+        idx = np.stack(np.meshgrid(*ranges, indexing="ij"), axis=-1).reshape(-1, dim)
+        p = lower + (idx + 0.5) * spacing
+        inside = _contains(body, p, tol)
+        flat = np.ravel_multi_index(tuple(idx[inside].T), tuple(n_axis))
+        fresh = ~taken[flat]
+        flat = flat[fresh]
+        if flat.size == 0:
+            raise SceneError(
+                f"{body.label} holds no particles: it is smaller than the spacing ({spacing:g} m) "
+                "or covered by bodies listed before it"
+            )
+        taken[flat] = True
+        xs.append(p[inside][fresh])
+        vs.append(np.broadcast_to(body.velocity, (flat.size, dim)))
+        kinds.append(np.full(flat.size, body.kind, dtype=np.int32))
+    return np.concatenate(xs), np.concatenate(vs), np.concatenate(kinds)
