@@ -2,7 +2,7 @@
 
 Each test builds a scene through ``jaxsand.load_scene`` (a dict, as a user's TOML file would be),
 runs it with ``rollout.advance`` and compares a measured observable with a number from outside the
-code (../shared/validation/REFERENCES.md):
+code (the project's validation references, REFERENCES.md):
 
   §3 granular column collapse (Lube et al. 2005; Lajeunesse et al. 2005): runout and final height,
   §4 angle of repose of a heap built slowly (infinite-slope Mohr–Coulomb),
@@ -13,7 +13,7 @@ code (../shared/validation/REFERENCES.md):
 The scenes are coarse 2D (20 particles across a column, cuts of 12 and 32 layers) so that the
 file runs in about four minutes on two CPU cores; the poured heaps of §4 need finer heaps than
 that and run only with JAXSAND_SLOW=1. docs/validation/make_sand_plots.py runs the same cases,
-finer, and draws the figures; the scene builders here are shared with that script, and the
+finer, and draws the figures; that script uses the scene builders here, and the
 observables (runout, height, flank angles) are fitting/observables.py's (tested on synthetic
 deposits in tests/test_observables.py). Results and discussion: docs/validation/sand.md.
 

@@ -1,5 +1,5 @@
-"""Water against external references (../shared/validation/REFERENCES.md §1–2); the dam-break
-data tables are in tests/data/ (see tests/data/README.md)."""
+"""Water against external references (the project's validation references, REFERENCES.md
+§1–2); the dam-break data tables are in tests/data/ (see tests/data/README.md)."""
 
 from __future__ import annotations
 
