@@ -57,7 +57,6 @@ MALFORMED = [
         _set("body.0.shape", "cone"),
         "[[body]] 1 shape must be one of 'box', 'sphere'",
     ),
-    ("mesh shape", _set("body.0.shape", "mesh"), "mesh bodies are not supported yet"),
     ("unknown material", _set("body.1.material", "mud"), "[[body]] 2 (cylinder) material must be"),
     (
         "key of another shape",
@@ -348,7 +347,9 @@ def test_embedded_default_scene_loads():
     assert s.cfg.dim == 3 and s.name == "dam_break_3d"
 
 
-@pytest.mark.parametrize("name", ["dam_break_2d", "dam_break_3d", "hydrostatic_tank_2d"])
+@pytest.mark.parametrize(
+    "name", ["dam_break_2d", "dam_break_3d", "hydrostatic_tank_2d", "sand_bunny"]
+)
 def test_examples_load(name):
     s = load_scene(Path(__file__).parents[1] / "examples" / f"{name}.toml")
     assert s.name == name and int(np.sum(np.asarray(s.state.kind) > 0)) > 0

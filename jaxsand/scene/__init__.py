@@ -34,7 +34,8 @@ from ..core.params import (
 )
 from ..core.state import SAND, State, empty_state
 from ..sph.timestep import stable_dt
-from .bodies import lattice_density, parse_bodies, sample
+from .bodies import lattice_density, mesh_infos, parse_bodies, sample
+from .mesh import MeshInfo
 from .table import SceneError, Table, check_box
 
 if sys.version_info >= (3, 11):
@@ -76,6 +77,7 @@ class Scene(NamedTuple):
     n_frames         frames after the initial one; n_frames·frame_every >= duration
     output           {"formats": list of "npz" | "vtk", "preview": bool}
     name             scene name (default output folder ./out/<name>)
+    meshes           a MeshInfo per mesh body (file, faces, watertight, holes, hole-filled volume)
     """
 
     cfg: Config
@@ -87,6 +89,7 @@ class Scene(NamedTuple):
     n_frames: int
     output: dict
     name: str
+    meshes: tuple[MeshInfo, ...] = ()
 
 
 def load_scene(source: str | Path | dict) -> Scene:
@@ -95,7 +98,7 @@ def load_scene(source: str | Path | dict) -> Scene:
     Raises SceneError for every malformed input, naming the key.
     """
     if isinstance(source, dict):
-        data, default_name = source, "scene"
+        data, default_name, base = source, "scene", None
     else:
         path = Path(source) if isinstance(source, str) else source
         try:
@@ -107,11 +110,13 @@ def load_scene(source: str | Path | dict) -> Scene:
         except tomllib.TOMLDecodeError as e:
             raise SceneError(f"scene file {str(path)!r} is not valid TOML: {e}") from None
         default_name = Path(path.name).stem
-    return _build(data, default_name)
+        base = Path(str(path)).parent
+    return _build(data, default_name, base)
 
 
-def _build(data: dict, default_name: str) -> Scene:
-    """Validate the parsed scene ``data`` and assemble Config, Params and the initial State."""
+def _build(data: dict, default_name: str, base: Path | None = None) -> Scene:
+    """Validate the parsed scene ``data`` and assemble Config, Params and the initial State;
+    relative mesh files are resolved against ``base`` (default: the current directory)."""
     name = _check_top_level(data, default_name)
     tables = {s: Table(f"[{s}]", data.get(s, {}), keys) for s, keys in _SECTIONS.items()}
     dom, tim, wat, snd, nbr, out = (tables[s] for s in _SECTIONS)
@@ -157,7 +162,7 @@ def _build(data: dict, default_name: str) -> Scene:
         raise out.fail("formats", f"must be a list drawn from {list(_FORMATS)}, got {formats!r}")
     output = {"formats": list(dict.fromkeys(formats)), "preview": out.boolean("preview", True)}
 
-    bodies = parse_bodies(data.get("body"), dim, lower, upper)
+    bodies = parse_bodies(data.get("body"), dim, lower, upper, base)
     x, v, kind = sample(bodies, lower, upper, spacing)
     n = x.shape[0]
     capacity = dom.integer("capacity", None, positive=True)
@@ -223,6 +228,7 @@ def _build(data: dict, default_name: str) -> Scene:
         n_frames,
         output,
         name,
+        mesh_infos(bodies),
     )
 
 

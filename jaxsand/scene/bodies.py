@@ -7,18 +7,21 @@ point goes to the first body that contains it (faces included), so bodies never 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
 from ..core.state import SAND, WATER
 from ..sph import kernels
-from .table import AXES, SceneError, Table, check_box
+from . import mesh as meshes
+from .table import AXES, REQUIRED, SceneError, Table, check_box
 
 SHAPES = {
     "box": ("lower", "upper"),
     "sphere": ("center", "radius"),
     "cylinder": ("center", "radius", "height"),
+    "mesh": ("file", "scale", "rotate", "translate"),
 }
 MATERIALS = {"water": WATER, "sand": SAND}
 
@@ -48,8 +51,11 @@ def lattice_density(spacing: float, support: float, dim: int) -> float:
     return float(np.sum(np.asarray(kernels.w(dist, support, dim), dtype=np.float64)))
 
 
-def parse_bodies(raw, dim: int, lower: np.ndarray, upper: np.ndarray) -> list[Body]:
-    """Validate the [[body]] tables (shape, material, extents inside the domain)."""
+def parse_bodies(
+    raw, dim: int, lower: np.ndarray, upper: np.ndarray, base: Path | None = None
+) -> list[Body]:
+    """Validate the [[body]] tables (shape, material, extents inside the domain). Relative mesh
+    files are resolved against ``base`` (default: the current directory)."""
     if raw is None or raw == []:
         raise SceneError("no bodies: add at least one [[body]] table (material, shape, ...)")
     if not isinstance(raw, list):
@@ -61,11 +67,6 @@ def parse_bodies(raw, dim: int, lower: np.ndarray, upper: np.ndarray) -> list[Bo
         if not isinstance(entry, dict):
             raise SceneError(f"{label} must be a table, got {entry!r}")
         shape = entry.get("shape")
-        if shape == "mesh":
-            raise SceneError(
-                f"{label} shape 'mesh': mesh bodies are not supported yet; "
-                f"use one of {', '.join(repr(s) for s in SHAPES)}"
-            )
         if shape not in SHAPES:
             raise SceneError(
                 f"{label} shape must be one of {', '.join(repr(s) for s in SHAPES)}, got {shape!r}"
@@ -75,7 +76,13 @@ def parse_bodies(raw, dim: int, lower: np.ndarray, upper: np.ndarray) -> list[Bo
         )
         kind = MATERIALS[table.choice("material", tuple(MATERIALS))]
         velocity = table.vector("velocity", dim, [0.0] * dim)
-        if shape == "box":
+        if shape == "mesh":
+            if dim != 3:
+                raise SceneError(f"{table.label} needs a 3D domain ([domain] dim = 3), got {dim}")
+            mesh = _mesh(table, base)
+            geometry = {"mesh": mesh}
+            lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
+        elif shape == "box":
             lo, hi = table.vector("lower", dim), table.vector("upper", dim)
             check_box(table.label, lo, hi)
             geometry = {"lower": lo, "upper": hi}
@@ -90,8 +97,9 @@ def parse_bodies(raw, dim: int, lower: np.ndarray, upper: np.ndarray) -> list[Bo
                 geometry["height"] = height
                 lo, hi = center - radius, center + radius
                 lo[-1], hi[-1] = center[-1], center[-1] + height
+        slack = tol if shape != "mesh" else 1e3 * tol  # mesh files often hold float32
         for a in range(dim):
-            if lo[a] < lower[a] - tol or hi[a] > upper[a] + tol:
+            if lo[a] < lower[a] - slack or hi[a] > upper[a] + slack:
                 raise SceneError(
                     f"{table.label} reaches outside the domain on axis {AXES[a]}: it spans "
                     f"[{lo[a]:g}, {hi[a]:g}], the domain [{lower[a]:g}, {upper[a]:g}]"
@@ -100,9 +108,38 @@ def parse_bodies(raw, dim: int, lower: np.ndarray, upper: np.ndarray) -> list[Bo
     return bodies
 
 
+def _mesh(table: Table, base: Path | None) -> meshes.Mesh:
+    """The placed mesh of a mesh body's table; its label gains the file name."""
+    name = table.raw("file", REQUIRED)
+    if not isinstance(name, str) or not name:
+        raise table.fail("file", f"must be the path of a mesh file, got {name!r}")
+    path = Path(name).expanduser()
+    if not path.is_absolute():
+        path = (base if base is not None else Path.cwd()) / path
+    scale = table.raw("scale", 1.0)
+    if isinstance(scale, (int, float)) and not isinstance(scale, bool):
+        scale = np.full(3, table.number("scale", 1.0, positive=True))
+    else:
+        scale = table.vector("scale", 3)
+        if np.any(scale <= 0):
+            raise table.fail("scale", f"must be > 0 on every axis, got {scale.tolist()}")
+    rotate = table.vector("rotate", 3, [0.0, 0.0, 0.0])
+    translate = table.vector("translate", 3, [0.0, 0.0, 0.0])
+    table.label = f"{table.label[:-1]} {name!r})"
+    return meshes.load_mesh(path, table.label, scale, rotate, translate)
+
+
+def mesh_infos(bodies: list[Body]) -> tuple[meshes.MeshInfo, ...]:
+    """What loading found for each mesh body, in the order of the bodies."""
+    return tuple(b.geometry["mesh"].info for b in bodies if b.shape == "mesh")
+
+
 def _contains(body: Body, p: np.ndarray, tol: float) -> np.ndarray:
-    """[P] bool: which points p [P, d] lie in the body (closed, with tolerance tol)."""
+    """[P] bool: which points p [P, d] lie in the body (closed, with tolerance tol; a mesh by its
+    winding number)."""
     g = body.geometry
+    if body.shape == "mesh":
+        return meshes.contains(g["mesh"], p)
     if body.shape == "box":
         return np.all((p >= g["lower"] - tol) & (p <= g["upper"] + tol), axis=-1)
     if body.shape == "sphere":
