@@ -76,3 +76,29 @@ def test_a_stage_flag_becomes_an_error_with_its_message(scene, monkeypatch):
     assert any(f.bit == TOO_MANY for f in FLAGS)
     with pytest.raises(SimulationError, match="no-op stage saw .* particles; raise its limit"):
         check(diag, scene.cfg)
+
+
+def test_a_rollout_saves_frames_of_the_output_contract(scene):
+    """rollout: a Frame (x, v, kind, mass, absorbed, saturation; no neighbor list) every
+    save_every steps, the last one the final state, which is advance's."""
+    from jaxsand.core.state import Frame
+
+    state, nbrs, _ = ro.initialize_jit(scene.state, scene.params, scene.cfg)
+    final, _, frames, diags = ro.rollout_jit(
+        state, nbrs, scene.params, scene.cfg, n_steps=6, save_every=3
+    )
+    want, _, _ = ro.advance_jit(state, nbrs, scene.params, scene.cfg, 6)
+    assert isinstance(frames, Frame) and Frame._fields == (
+        "x",
+        "v",
+        "kind",
+        "mass",
+        "absorbed",
+        "saturation",
+    )
+    assert frames.x.shape == (2,) + state.x.shape and diags["neighbors"].rebuilds.shape == (2,)
+    np.testing.assert_array_equal(np.asarray(frames.x[-1]), np.asarray(final.x))
+    np.testing.assert_allclose(np.asarray(final.x), np.asarray(want.x), atol=1e-6)
+    assert not np.allclose(np.asarray(frames.x[0]), np.asarray(state.x))  # it moved
+    with pytest.raises(ValueError, match="multiple of save_every"):
+        ro.rollout(state, nbrs, scene.params, scene.cfg, n_steps=7, save_every=3)
