@@ -56,7 +56,7 @@ def test_icosphere_volume(tmp_path):
 
 def test_bunny_volume_matches_hole_filled_volume():
     """The open Stanford bunny at 20 particles across: the winding-number sample against the
-    volume of the surface with its 13 holes closed by fans (divergence theorem, no sampling)."""
+    volume of the surface with its 5 holes closed by fans (divergence theorem, no sampling)."""
     bunny = trimesh.load(DATA / "bunny.ply", force="mesh")
     assert not bunny.is_watertight
     spacing = float(np.max(bunny.extents)) / 20
