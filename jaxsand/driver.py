@@ -54,19 +54,18 @@ def _counts(kind: np.ndarray) -> dict:
 def _diagnostics(diag: Diagnostics, scene: Scene, cfg, max_clusters: int) -> dict:
     """The summary's diagnostics of the accumulated ``diag``; ``sand`` is None without sand.
 
-    sand.n_rigid, sand.n_clusters   rigid sand particles and rigid clusters of the last step
-    sand.max_n_clusters             most rigid clusters at the end of any frame
-    sand.cluster_rounds             most label-propagation rounds one step's cluster search took
+    sand                            the sand stage's report (``physics.sand``): the counts of
+                                    the last step (n_sand, n_yielding; with the clusters model
+                                    n_rigid, n_clusters, cluster_rounds the most
+                                    label-propagation rounds of a step, and max_n_clusters the
+                                    most rigid clusters at the end of any frame)
     """
     d = jax.device_get(diag)
     nb, dens, sd, health = d["neighbors"], d["densities"], d["sand"], d["boundaries"]
     has_sand = bool(np.any(np.asarray(scene.state.kind) == SAND))
-    sand = {
-        "n_rigid": int(sd.n_rigid),
-        "n_clusters": int(sd.n_clusters),
-        "max_n_clusters": max(max_clusters, int(sd.n_clusters)),
-        "cluster_rounds": int(sd.cluster_rounds),
-    }
+    sand = {f: int(getattr(sd, f)) for f in sd._fields if f != "flags"}
+    if "n_clusters" in sand:
+        sand["max_n_clusters"] = max(max_clusters, sand["n_clusters"])
     return {
         "max_neighbors": int(nb.max_neighbors),
         "neighbor_capacity": cfg.neighbors.capacity,
@@ -167,7 +166,7 @@ def simulate(scene: Scene, out_dir: str | Path | None = None, progress: bool = T
                 run_s += time.perf_counter() - r0 - recompile_s
                 summary["steps"] += spf
                 total = merge(total, diag)
-                max_clusters = max(max_clusters, int(diag["sand"].n_clusters))
+                max_clusters = max(max_clusters, int(getattr(diag["sand"], "n_clusters", 0)))
                 errors.check(diag, cfg, where=f"frame {k}, t = {t:.4g} s")
                 frames.append(frame_from_state(state, t))
                 if writer is not None:

@@ -4,6 +4,7 @@ jit wrappers. The carry is the State and the neighbor list; a rollout saves Fram
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 
 from .backends import resolve
 from .core import diagnostics
@@ -11,6 +12,7 @@ from .core.context import Context
 from .core.params import Config, Params
 from .core.state import State, frame_of
 from .physics import water
+from .physics.sand.elastoplastic import geostatic_stress
 from .pipeline import step
 from .sph.neighbors import NeighborList, empty_list, refresh
 
@@ -22,8 +24,14 @@ def _zero_diagnostics(state, nbrs, params, cfg):
 
 def initialize(state: State, params: Params, cfg: Config):
     """The first neighbor list and densities of a fresh state (no time advance): returns
-    (state, nbrs, diagnostics) with the reports of those two stages."""
+    (state, nbrs, diagnostics) with the reports of those two stages. Under the elastoplastic
+    sand law, sand whose stress is zero everywhere (a fresh scene; a resumed one carries its
+    stress) starts from the stress at rest (``elastoplastic.geostatic_stress``)."""
     cfg = resolve(cfg)
+    if cfg.sand.enabled and cfg.sand.model == "elastoplastic":
+        fresh = jnp.all(state.stress == 0.0)
+        stress = jnp.where(fresh, geostatic_stress(state, params, cfg), state.stress)
+        state = state._replace(stress=stress)
     nbrs = empty_list(state.capacity, cfg.dim, cfg.neighbors.capacity)
     nbrs, report = refresh(state, nbrs, cfg, force=True)
     ctx, dens = water.densities_stage(Context(state=state, nbrs=nbrs, params=params, cfg=cfg))

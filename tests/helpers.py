@@ -49,6 +49,7 @@ def fill_state(
         h=put(s.h, h),
         absorbed=s.absorbed.astype(dtype),
         saturation=s.saturation.astype(dtype),
+        stress=s.stress.astype(dtype),
     )
 
 

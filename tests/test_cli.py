@@ -57,9 +57,8 @@ def test_run_writes_frames_vtk_summary_and_preview(tiny_toml, tmp_path):
         "sand",
     } <= set(summary["diagnostics"])
     sand = summary["diagnostics"]["sand"]
-    assert set(sand) == {"n_rigid", "n_clusters", "max_n_clusters", "cluster_rounds"}
-    assert 0 <= sand["n_clusters"] <= sand["max_n_clusters"] and 0 <= sand["n_rigid"] <= 30
-    assert sand["n_clusters"] <= sand["n_rigid"] and sand["cluster_rounds"] >= 0
+    assert set(sand) == {"n_sand", "n_yielding"}  # the elastoplastic law's report
+    assert sand["n_sand"] == 30 and 0 <= sand["n_yielding"] <= 30
     assert summary["scene"] == "tiny" and summary["error"] is None
     assert summary["particles"] == {"water": 100, "sand": 30, "total": 130}
     assert summary["frames"] == 4 and summary["ms_per_step"] > 0
@@ -95,7 +94,7 @@ def test_summary_reports_rigid_sand_clusters(tmp_path):
             "name": "two_blocks",
             "domain": {"dim": 2, "lower": [0.0, 0.0], "upper": [0.4, 0.2], "spacing": 0.02},
             "time": {"duration": 0.04, "frame_every": 0.02},
-            "sand": {"cohesion": 2000.0},
+            "sand": {"cohesion": 2000.0, "model": "clusters"},
             "body": [
                 {**block, "lower": [0.0, 0.0], "upper": [0.12, 0.1]},
                 {**block, "lower": [0.28, 0.0], "upper": [0.4, 0.1]},

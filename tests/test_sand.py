@@ -1,5 +1,6 @@
-"""Sand (thesis §3.3): strain rate, frictional stress, Mohr–Coulomb yield, rigid clusters,
-rigid-body motion, stress divergence, wall friction and the composed sand stage.
+"""Sand after the thesis (§3.3, SandConfig.model = "clusters"): strain rate, frictional stress,
+Mohr–Coulomb yield, rigid clusters, rigid-body motion, stress divergence, wall friction and the
+composed sand stage.
 
 Reference values come from outside the code under test: scipy's connected components, closed-form
 yield thresholds, Newton–Euler rigid-body balances, the analytic parabola of a thrown body, and
@@ -14,7 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import box_config, fill_state, lattice
+from helpers import box_config as _box_config
+from helpers import fill_state, lattice
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
@@ -27,6 +29,12 @@ from jaxsand.physics import motion, water
 from jaxsand.physics.sand import clusters, law, stage
 from jaxsand.physics.sand import rigid as rb
 from jaxsand.sph import neighbors
+
+
+def box_config(*args, **options) -> Config:
+    """``helpers.box_config`` with the thesis's sand model."""
+    return _box_config(*args, **options).replace(sand={"model": "clusters"})
+
 
 # module-level jit: compiled once per static configuration and shared by the tests
 _clusters = jax.jit(clusters.rigid_clusters, static_argnames=("cfg",))

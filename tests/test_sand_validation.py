@@ -53,12 +53,27 @@ RHO_SAND = 1600.0
 # ---------------------------------------------------------------------------------------------
 
 
-def sand_scene(upper, spacing, boxes, friction_angle=30.0, cohesion=0.0, sound_speed=None, dim=2):
-    """A Scene of sand boxes [(lower, upper), ...] in the box [0, upper] (gravity along −y)."""
+def sand_scene(
+    upper,
+    spacing,
+    boxes,
+    friction_angle=30.0,
+    cohesion=0.0,
+    sound_speed=None,
+    dim=2,
+    model="clusters",
+):
+    """A Scene of sand boxes [(lower, upper), ...] in the box [0, upper] (gravity along −y), with
+    the sand ``model`` (SandConfig.model)."""
     data = {
         "domain": {"dim": dim, "lower": [0.0] * dim, "upper": list(upper), "spacing": spacing},
         "time": {"duration": 1.0, "frame_every": 1.0},
-        "sand": {"density": RHO_SAND, "friction_angle": friction_angle, "cohesion": cohesion},
+        "sand": {
+            "density": RHO_SAND,
+            "friction_angle": friction_angle,
+            "cohesion": cohesion,
+            "model": model,
+        },
         "neighbors": {"backend": "jax"},  # see the module docstring
         "body": [
             {"material": "sand", "shape": "box", "lower": list(lo), "upper": list(hi)}
@@ -110,7 +125,11 @@ COLLAPSE_L0 = 0.2  # column length [m]
 
 @functools.cache
 def column_collapse(
-    aspect: float, friction_angle: float, n_across: int = 20, duration: float = 1.0
+    aspect: float,
+    friction_angle: float,
+    n_across: int = 20,
+    duration: float = 1.0,
+    model: str = "clusters",
 ):
     """Collapse of a column of length L0 and height a·L0 against the back wall x = 0 on the floor
     (rough: Coulomb friction μ = tan φ). Returns ((L∞ − L0)/L0, H∞/H0, final positions)."""
@@ -121,6 +140,7 @@ def column_collapse(
         dx,
         [((0.0, 0.0), (l0, h0))],
         friction_angle=friction_angle,
+        model=model,
     )
     state, nbrs, params = start(scene)
     state, _ = advance(state, nbrs, params, scene.cfg, duration)
@@ -269,6 +289,7 @@ def vertical_cut(
     duration: float,
     hc_layers: int = CUT_HC_LAYERS,
     spacing: float = CUT_SPACING,
+    model: str = "clusters",
 ):
     """A block of cohesive sand against the left wall with a free vertical face on the right, of
     height fraction · H_c (H_c = hc_layers spacings). Returns (largest displacement of a face
@@ -285,6 +306,7 @@ def vertical_cut(
         [((0.0, 0.0), (width, height))],
         friction_angle=friction_angle,
         cohesion=c,
+        model=model,
     )
     x0 = np.asarray(scene.state.x, np.float64)[np.asarray(scene.state.kind) == SAND]
     face = x0[:, 0] > width - dx

@@ -32,16 +32,26 @@ class WaterParams(NamedTuple):
 class SandParams(NamedTuple):
     """Sand (thesis section 3.3). Scalar arrays, SI units.
 
-    density            rest density ρ_s0 of the sand continuum                    [kg/m³]
-    friction_angle     internal friction angle φ (radians)                        (eqs. 8, 10)
-    cohesion           Mohr–Coulomb cohesion c of dry sand                        [Pa] (eq. 10)
-    yield_temperature  width of the smooth relaxation of the yield switch        [Pa]
-                       (used only where SandConfig.smooth_yield is on)
+    density               rest density ρ_s0 of the sand continuum                 [kg/m³]
+    friction_angle        Mohr–Coulomb friction angle φ (radians)       (eqs. 8, 10; MODEL 3.3b)
+    cohesion              Mohr–Coulomb cohesion c of dry sand                     [Pa]
+    youngs_modulus        Young's modulus E of the elastoplastic law              [Pa]
+    poisson_ratio         Poisson's ratio ν of the elastoplastic law
+    artificial_viscosity  Monaghan's α between sand particles (elastoplastic law)
+    yield_temperature     width of the smooth relaxation of the yield switch     [Pa]
+                          (rigid-cluster model with SandConfig.smooth_yield only)
+
+    φ and c mean what they mean in a soil lab: the elastoplastic law's Drucker–Prager cone is
+    matched to the Mohr–Coulomb criterion τ = c + σ_n tan φ in plane strain
+    (``physics.sand.elastoplastic.drucker_prager``).
     """
 
     density: jnp.ndarray
     friction_angle: jnp.ndarray
     cohesion: jnp.ndarray
+    youngs_modulus: jnp.ndarray
+    poisson_ratio: jnp.ndarray
+    artificial_viscosity: jnp.ndarray
     yield_temperature: jnp.ndarray
 
 
@@ -76,6 +86,9 @@ DEFAULTS = {
         "density": 1600.0,
         "friction_angle": 0.5235987755982988,
         "cohesion": 0.0,
+        "youngs_modulus": 1.0e6,
+        "poisson_ratio": 0.3,
+        "artificial_viscosity": 0.1,
         "yield_temperature": 1.0,
     },
 }
@@ -154,6 +167,9 @@ class NeighborConfig:
         return dataclasses.replace(self, **changes)
 
 
+SAND_MODELS = ("elastoplastic", "clusters")
+
+
 @dataclasses.dataclass(frozen=True)
 class SandConfig:
     """Switches of the sand stage.
@@ -161,11 +177,19 @@ class SandConfig:
     enabled       the state may hold sand; False leaves the sand stage out of the compiled step
                   (no process turns water into sand, so a scene without sand bodies never
                   needs it)
-    smooth_yield  relax the Mohr–Coulomb switch into a sigmoid (for gradients w.r.t. c, φ)
+    model         "elastoplastic": the continuous Drucker–Prager law of MODEL.md 3.3b, the
+                  calibration model (``physics.sand.elastoplastic``); "clusters": the thesis's
+                  Zhu & Bridson switch with rigid clusters (``physics.sand.stage``)
+    smooth_yield  relax the clusters model's Mohr–Coulomb switch into a sigmoid
     """
 
     enabled: bool = True
+    model: str = "elastoplastic"
     smooth_yield: bool = False
+
+    def __post_init__(self):
+        if self.model not in SAND_MODELS:
+            raise ValueError(f"SandConfig.model must be one of {SAND_MODELS}, got {self.model!r}")
 
     def replace(self, **changes) -> SandConfig:
         return dataclasses.replace(self, **changes)

@@ -25,6 +25,8 @@ class State(NamedTuple):
     h           [C]     kernel support radius [m]
     absorbed    [C]     water mass held in a sand particle [kg]
     saturation  [C]     pore saturation of a sand particle, in [0, 1]
+    stress      [C, 3, 3]  Cauchy stress of a sand particle under the elastoplastic law [Pa],
+                        tension positive; in 2D (plane strain) the in-plane block and σ_zz
 
     The neighbor list is kept apart (``jaxsand.sph.neighbors.NeighborList``).
     """
@@ -37,6 +39,7 @@ class State(NamedTuple):
     h: jnp.ndarray
     absorbed: jnp.ndarray
     saturation: jnp.ndarray
+    stress: jnp.ndarray
 
     @property
     def capacity(self) -> int:
@@ -80,6 +83,7 @@ def empty_state(capacity: int, dim: int) -> State:
         h=zf,
         absorbed=zf,
         saturation=zf,
+        stress=jnp.zeros((c, 3, 3), jnp.float32),
     )
 
 

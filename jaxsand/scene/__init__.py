@@ -26,6 +26,7 @@ from ..boundary.images import face_sets
 from ..core.params import (
     BACKENDS,
     PAIR_SUMS,
+    SAND_MODELS,
     Config,
     NeighborConfig,
     Params,
@@ -33,6 +34,7 @@ from ..core.params import (
     make_params,
 )
 from ..core.state import SAND, State, empty_state
+from ..physics.sand.elastoplastic import wave_speed, youngs_modulus_for
 from ..sph.timestep import stable_dt
 from .bodies import lattice_density, mesh_infos, parse_bodies, sample
 from .mesh import MeshInfo
@@ -57,7 +59,17 @@ _SECTIONS = {
     "domain": ("dim", "lower", "upper", "spacing", "capacity", "support"),
     "time": ("duration", "frame_every", "dt", "damping"),
     "water": ("density", "viscosity", "artificial_viscosity", "surface_tension", "speed_of_sound"),
-    "sand": ("density", "friction_angle", "cohesion", "smooth_yield", "yield_temperature"),
+    "sand": (
+        "density",
+        "friction_angle",
+        "cohesion",
+        "model",
+        "youngs_modulus",
+        "poisson_ratio",
+        "artificial_viscosity",
+        "smooth_yield",
+        "yield_temperature",
+    ),  # fmt: skip
     "neighbors": ("capacity", "cell_capacity", "skin", "wall_capacity", "backend", "pair_sum"),
     "output": ("formats", "preview"),
 }
@@ -136,6 +148,11 @@ def _build(data: dict, default_name: str, base: Path | None = None) -> Scene:
     friction_deg = snd.number("friction_angle", 30.0)
     if not 0.0 < friction_deg < 90.0:
         raise snd.fail("friction_angle", f"must be in (0, 90) degrees, got {friction_deg:g}")
+    model = snd.choice("model", SAND_MODELS, SAND_MODELS[0])
+    youngs_modulus = snd.number("youngs_modulus", None, positive=True)
+    poisson_ratio = snd.number("poisson_ratio", 0.3, nonnegative=True)
+    if not poisson_ratio < 0.5:
+        raise snd.fail("poisson_ratio", f"must be in [0, 0.5), got {poisson_ratio:g}")
     smooth_yield = snd.boolean("smooth_yield", False)
     yield_temperature = snd.number("yield_temperature", None, positive=True)
     water = dict(
@@ -148,6 +165,8 @@ def _build(data: dict, default_name: str, base: Path | None = None) -> Scene:
         density=rho_sand,
         friction_angle=math.radians(friction_deg),
         cohesion=snd.number("cohesion", 0.0, nonnegative=True),
+        poisson_ratio=poisson_ratio,
+        artificial_viscosity=snd.number("artificial_viscosity", 0.1, nonnegative=True),
     )
     if yield_temperature is not None:  # else the default of make_params
         sand["yield_temperature"] = yield_temperature
@@ -180,12 +199,18 @@ def _build(data: dict, default_name: str, base: Path | None = None) -> Scene:
     body_speed = max(float(np.linalg.norm(b.velocity)) for b in bodies)
     v_max = max(math.sqrt(2.0 * GRAVITY * height), body_speed)
     c0 = sound_speed if sound_speed is not None else SOUND_SPEED_FACTOR * v_max
-    dt_max = stable_dt(spacing, c0, v_max, viscosity, rho_water)
+    # the sand's elastic waves travel at c0 unless [sand] youngs_modulus says otherwise
+    if youngs_modulus is None:
+        youngs_modulus = youngs_modulus_for(c0, poisson_ratio, rho_sand)
+    sand["youngs_modulus"] = youngs_modulus
+    c_sand = float(wave_speed(youngs_modulus, poisson_ratio, rho_sand))
+    c_max = max(c0, c_sand) if np.any(kind == SAND) and model == "elastoplastic" else c0
+    dt_max = stable_dt(spacing, c_max, v_max, viscosity, rho_water)
     if dt_given is not None and dt_given > dt_max:
         raise tim.fail(
             "dt",
             f"({dt_given:g} s) is above the largest stable dt {dt_max:.4g} s "
-            f"(speed of sound {c0:.3g} m/s, v_max {v_max:.3g} m/s); "
+            f"(wave speed {c_max:.3g} m/s, v_max {v_max:.3g} m/s); "
             "lower it or leave it out",
         )
     dt = dt_given if dt_given is not None else DT_SAFETY * dt_max
@@ -203,7 +228,7 @@ def _build(data: dict, default_name: str, base: Path | None = None) -> Scene:
         backend=backend,
         pair_sum=pair_sum,
         neighbors=NeighborConfig(skin=skin),
-        sand=SandConfig(enabled=bool(np.any(kind == SAND)), smooth_yield=smooth_yield),
+        sand=SandConfig(enabled=bool(np.any(kind == SAND)), model=model, smooth_yield=smooth_yield),
     )
     cfg = resolve(_search_sizes(cfg, neighbor_capacity, cell_capacity))
     cfg = cfg.replace(neighbors={"wall_capacity": wall_capacity or _wall_rows(cfg, x)})

@@ -53,18 +53,31 @@ def correction_matrix(b: jnp.ndarray) -> jnp.ndarray:
     return jnp.where(ok[..., None, None], jnp.linalg.inv(b_safe), one)
 
 
+def gradient_pair(g, f_i, f_j, vol_j):
+    """One pair's shares of ``corrected_gradient``: V_j (f_j − f_i) ⊗ ∇W̄_ij and
+    V_j x_ji ⊗ ∇W̄_ij (the pair's share of B), for g a ``pairs.Pair``; f [.., m] -> ([.., m, d],
+    [.., d, d])."""
+    grad = gradient_weight(vol_j, g.f)[..., None] * g.x_ij  # V_j ∇W̄_ij
+    df = f_j - f_i
+    return df[..., :, None] * grad[..., None, :], (-g.x_ij)[..., :, None] * grad[..., None, :]
+
+
+def gradient_sums(x, field, h, vol, nbr, cfg: Config):
+    """(Σ_j V_j (f_j − f_i) ⊗ ∇W̄_ij [C, m, d], B_i [C, d, d]) over the neighbor lists, the two
+    sums of ``corrected_gradient`` (``gradient_pair``)."""
+
+    def term(g, f_i, other_j):
+        f_j, vol_j = other_j
+        return gradient_pair(g, f_i, f_j, vol_j)
+
+    return geometric_sum(term, x, h, field, (field, vol), nbr, cfg)
+
+
 def corrected_gradient(x, field, h, vol, nbr, cfg: Config) -> jnp.ndarray:
     """(∇f)_i = (Σ_j V_j (f_j − f_i) ⊗ ∇W̄_ij) L_i, (∇f)_ab = ∂f_a/∂x_b, L_i from
     ``correction_matrix``. x [C, d]; field [C, m]; h, vol [C] (V_j = 0 leaves j out);
     nbr [C, K]. Returns [C, m, d]."""
-
-    def term(g, f_i, other_j):
-        f_j, vol_j = other_j
-        grad = gradient_weight(vol_j, g.f)[..., None] * g.x_ij  # V_j ∇W̄_ij
-        df = f_j - f_i
-        return df[..., :, None] * grad[..., None, :], (-g.x_ij)[..., :, None] * grad[..., None, :]
-
-    g_raw, b = geometric_sum(term, x, h, field, (field, vol), nbr, cfg)
+    g_raw, b = gradient_sums(x, field, h, vol, nbr, cfg)
     return g_raw @ correction_matrix(b)
 
 

@@ -148,6 +148,32 @@ def image_sum(term, x, h, nbr, images, side, coef, cfg, vector: bool = False):
     return jnp.zeros((c + 1,) + total.shape[1:], total.dtype).at[rows].add(total)[:c]
 
 
+def image_geometric_sum(fn, x, h, own, other, nbr, images, cfg):
+    """Σ over the wall-image rows of ``images`` of fn(g, own_i, other_j, flip) for the images
+    j' = R x_j of i and of its neighbors j, added into the rows of the particles i; g the ``Pair``
+    of x_i and R x_j, flip [.., d] the axes the row reflects (1.0 / 0.0), so that fn can reflect
+    the tensors it carries. x [C, d]; h [C]; own, other pytrees of [C, ...] arrays (other padded
+    with zeros: fn proportional to a field of other adds nothing on empty slots); nbr [C, K];
+    images ``boundary.images.Images``."""
+    c = x.shape[0]
+    rows = images.row
+    cols = jnp.concatenate([rows[:, None], pad(nbr, c)[rows]], axis=1)  # the particle first
+    xp, hp = pad(x, FAR), pad(h, 1.0)
+    own_r = (xp[rows], hp[rows], jax.tree.map(lambda a: pad(a, 0.0)[rows], own))
+    own_r = own_r + (images.flip.astype(x.dtype), images.wall)
+    other_p = (xp, hp, jax.tree.map(lambda a: pad(a, 0.0), other))
+
+    def term(o, t):
+        (x_i, h_i, own_i, flip, wall), (x_j, h_j, other_j) = o, t
+        image = reflect(x_j, flip, wall)
+        return fn(pair_geometry(x_i, image, h_i, h_j, cfg), own_i, other_j, flip)
+
+    total = pair_sum(term, cols, own_r, other_p, cfg.pair_sum)
+    return jax.tree.map(
+        lambda t: jnp.zeros((c + 1,) + t.shape[1:], t.dtype).at[rows].add(t)[:c], total
+    )
+
+
 def pair_sum(fn, nbr: jnp.ndarray, own, other, mode: str = "scan"):
     """Σ_j fn(own_i, other_j) over each particle's neighbor list.
 

@@ -34,6 +34,7 @@ from ...sph.kernels import w as kernel_w
 from ...sph.operators import corrected_gradient, symmetric_divergence
 from ...sph.pairs import geometric_sum
 from .. import water
+from . import elastoplastic
 from .clusters import rigid_clusters
 from .law import (
     frictional_stress,
@@ -246,16 +247,37 @@ def sand_forces(state: State, nbr, images: Images, rho, a_other, params: Params,
     return SandForces(acc, w, rigid, labels, p), report
 
 
+def plastic_stage(ctx: Context):
+    """The elastoplastic law (``elastoplastic.elastoplastic_forces``): the sand rows of ctx.acc
+    and the sand's stress in ctx.state; skipped without sand."""
+    s = ctx.state
+    sand = s.kind == SAND
+    forces, report = jax.lax.cond(
+        jnp.any(sand),
+        lambda: elastoplastic.elastoplastic_forces(
+            s, ctx.nbrs.nbr, ctx.images, ctx.acc, ctx.params, ctx.cfg
+        ),
+        lambda: elastoplastic.no_plastic(s),
+    )
+    acc = jnp.where(sand[:, None], forces.acceleration, ctx.acc)
+    return ctx._replace(state=s._replace(stress=forces.stress), acc=acc), report
+
+
 @stage("sand")
 def stage_fn(ctx: Context):
-    """``sand_forces`` on the sand rows of ctx.acc (which then hold the sand's whole
-    acceleration), and ctx.rigid for the integrate stage; skipped without sand, left out of the
-    compiled step under SandConfig.enabled = False (a flag if sand appears anyway)."""
+    """The sand's stresses under SandConfig.model: the elastoplastic law (``plastic_stage``), or
+    the thesis's switch and clusters, ``sand_forces`` on the sand rows of ctx.acc (which then
+    hold the sand's whole acceleration) and ctx.rigid for the integrate stage; skipped without
+    sand, left out of the compiled step under SandConfig.enabled = False (a flag if sand
+    appears anyway)."""
     s, cfg = ctx.state, ctx.cfg
     sand = s.kind == SAND
     if not cfg.sand.enabled:
-        _, report = no_sand(s)
+        plastic = cfg.sand.model == "elastoplastic"
+        report = (elastoplastic.no_plastic(s) if plastic else no_sand(s))[1]
         return ctx, report._replace(flags=set_if(jnp.any(sand), SAND_LEFT_OUT))
+    if cfg.sand.model == "elastoplastic":
+        return plastic_stage(ctx)
     forces, report = jax.lax.cond(
         jnp.any(sand),
         lambda: sand_forces(s, ctx.nbrs.nbr, ctx.images, s.rho, ctx.acc, ctx.params, cfg),
