@@ -1,12 +1,14 @@
-"""Command line: ``jaxsand run [SCENE.toml] [-o OUT]``.
+"""Command line: ``jaxsand run [SCENE.toml] [-o OUT] [--resume]`` and ``jaxsand render OUT``.
 
-Without a scene file, runs the embedded default scene (a 3D dam break). Bad input and failed runs
-exit with status 1 and a one-line message that says what to change.
+Without a scene file, ``run`` runs the embedded default scene (a 3D dam break). Bad input and
+failed runs exit with status 1 and a one-line message that says what to change; a run stopped
+by Ctrl-C exits with status 130 and prints the command that continues it.
 """
 
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 from pathlib import Path
 
@@ -14,7 +16,8 @@ import numpy as np
 
 from .core.errors import SimulationError
 from .core.state import FREE
-from .driver import simulate
+from .driver import Interrupted, redraw, simulate
+from .io import OutputError
 from .scene import DEFAULT_SCENE, SceneError, load_scene
 
 
@@ -29,10 +32,25 @@ def _parser() -> argparse.ArgumentParser:
     )
     run.add_argument("-o", "--out", help="output folder (default: ./out/<scene name>)")
     run.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    run.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in the output folder from its last checkpoint",
+    )
+    render = sub.add_parser(
+        "render", help="draw preview.png and animation.gif again from the frames of a run"
+    )
+    render.add_argument("out", help="output folder of a run")
     return parser
 
 
-def run(scene_file: str | None, out_dir: str | None, quiet: bool) -> int:
+def _resume_command(scene_file: str | None, out: Path) -> str:
+    """The command line that continues the run of ``scene_file`` in ``out``."""
+    scene = [scene_file] if scene_file else []
+    return shlex.join(["jaxsand", "run", *scene, "-o", str(out), "--resume"])
+
+
+def run(scene_file: str | None, out_dir: str | None, quiet: bool, resume: bool = False) -> int:
     """Load, simulate and report; returns the exit status."""
     try:
         scene = load_scene(scene_file if scene_file else DEFAULT_SCENE)
@@ -46,18 +64,32 @@ def run(scene_file: str | None, out_dir: str | None, quiet: bool) -> int:
         f"{scene.steps_per_frame} steps (dt = {scene.cfg.dt:.3g} s) -> {out}"
     )
     try:
-        summary = simulate(scene, out, progress=not quiet).summary
-    except SimulationError as e:
+        summary = simulate(scene, out, progress=not quiet, resume=resume).summary
+    except (SimulationError, OutputError) as e:
         print(f"jaxsand: error: {e}", file=sys.stderr)
         return 1
+    except Interrupted as e:
+        print(
+            f"jaxsand: interrupted after frame {e.frame}; continue with: "
+            f"{_resume_command(scene_file, out)}",
+            file=sys.stderr,
+        )
+        return 130
     except KeyboardInterrupt:
-        print(f"jaxsand: interrupted; the finished frames are in {out}", file=sys.stderr)
+        print(
+            f"jaxsand: interrupted; the finished frames are in {out}; continue from the last "
+            f"checkpoint with: {_resume_command(scene_file, out)}",
+            file=sys.stderr,
+        )
         return 130
     formats = scene.output["formats"]
     written = [
         f"{out / 'frames'}/*.npz" if "npz" in formats else None,
         f"{out / 'vtk' / 'frames.pvd'}" if "vtk" in formats else None,
-        f"{out / 'preview.png'}" if scene.output["preview"] else None,
+        f"{out / 'surfaces' / 'surfaces.pvd'}"
+        if "surface" in formats and scene.cfg.dim == 3
+        else None,
+        f"{out / 'preview.png'}, {out / 'animation.gif'}" if scene.output["preview"] else None,
         f"{out / 'summary.json'}",
     ]
     print("wrote " + ", ".join(w for w in written if w))
@@ -68,7 +100,20 @@ def run(scene_file: str | None, out_dir: str | None, quiet: bool) -> int:
     return 0
 
 
+def render(out_dir: str) -> int:
+    """Redraw the previews of the run in ``out_dir``; returns the exit status."""
+    try:
+        paths = redraw(out_dir)
+    except OutputError as e:
+        print(f"jaxsand: error: {e}", file=sys.stderr)
+        return 1
+    print("wrote " + ", ".join(str(p) for p in paths))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``jaxsand`` console script."""
     args = _parser().parse_args(argv)
-    return run(args.scene, args.out, args.quiet)
+    if args.command == "render":
+        return render(args.out)
+    return run(args.scene, args.out, args.quiet, args.resume)

@@ -285,7 +285,7 @@ class Checkpoint(NamedTuple):
     times          [frame + 1] simulated times of the frames 0..frame [s]
     wall_capacity  rows of wall images the run had grown to
     fingerprint    identifies the scene's Config, Params and frame schedule
-    counters       host counters: steps, max_clusters, run_s, compile_s, wall_s
+    counters       host counters by name (Python ints and floats)
     """
 
     state: State
@@ -305,7 +305,7 @@ def write_checkpoint(path: str | Path, ckpt: Checkpoint) -> None:
     arrays.update({f"nbrs.{k}": np.asarray(v) for k, v in host[1]._asdict().items()})
     for stage, record in host[2].items():
         arrays.update({f"diag.{stage}.{k}": np.asarray(v) for k, v in record._asdict().items()})
-    arrays.update({f"counter.{k}": np.float64(v) for k, v in ckpt.counters.items()})
+    arrays.update({f"counter.{k}": np.asarray(v) for k, v in ckpt.counters.items()})
     arrays.update(
         frame=np.int64(ckpt.frame),
         times=np.asarray(ckpt.times, np.float64),
@@ -337,7 +337,7 @@ def load_checkpoint(path: str | Path, diagnostics_like: Diagnostics) -> Checkpoi
             wall_capacity=int(arrays["wall_capacity"]),
             fingerprint=str(arrays["fingerprint"]),
             counters={
-                k.removeprefix("counter."): float(v)
+                k.removeprefix("counter."): v.item()
                 for k, v in arrays.items()
                 if k.startswith("counter.")
             },

@@ -25,7 +25,7 @@ def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     )
 
 
-def test_run_writes_frames_vtk_summary_and_preview(tiny_toml, tmp_path):
+def test_run_writes_frames_vtk_summary_previews_and_checkpoint(tiny_toml, tmp_path):
     out = tmp_path / "out"
     proc = _run(str(tiny_toml), "-o", str(out), cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
@@ -85,6 +85,10 @@ def test_run_writes_frames_vtk_summary_and_preview(tiny_toml, tmp_path):
     pvd = ET.parse(out / "vtk" / "frames.pvd").getroot()
     assert len(pvd.findall("Collection/DataSet")) == 4
     assert (out / "preview.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "animation.gif").read_bytes()[:6] == b"GIF89a"
+    assert not (out / "surfaces").exists()  # surfaces are 3D only
+    checkpoint = driver.read_checkpoint(load_scene(tiny_toml), out)
+    assert checkpoint.frame == 3 and list(checkpoint.times) == times
 
 
 def test_summary_reports_rigid_sand_clusters(tmp_path):

@@ -176,7 +176,7 @@ def test_checkpoint_round_trips_exactly(tmp_path):
     nbrs = NeighborList(rng.integers(0, 17, (16, 5), dtype=np.int32), state.x + 1e-3)
     diag = {"boundaries": _Record(np.int32(4), np.float32(1.25))}
     ckpt = Checkpoint(
-        state, nbrs, diag, 3, np.array([0.0, 0.1, 0.2, 0.3]), 40, "abc", {"steps": 30.0}
+        state, nbrs, diag, 3, np.array([0.0, 0.1, 0.2, 0.3]), 40, "abc", {"steps": 30, "run_s": 1.5}
     )
     path = tmp_path / "checkpoint.npz"
     write_checkpoint(path, ckpt)
@@ -190,7 +190,8 @@ def test_checkpoint_round_trips_exactly(tmp_path):
     assert back.diagnostics["boundaries"].max_speed.dtype == np.float32
     np.testing.assert_array_equal(back.times, ckpt.times)
     assert (back.frame, back.wall_capacity, back.fingerprint) == (3, 40, "abc")
-    assert back.counters == {"steps": 30.0}
+    assert back.counters == {"steps": 30, "run_s": 1.5}
+    assert isinstance(back.counters["steps"], int)
     assert not list(tmp_path.glob("*.tmp"))
 
 

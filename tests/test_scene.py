@@ -88,6 +88,11 @@ MALFORMED = [
         "[output] formats must be a list drawn",
     ),
     ("preview type", _set("output", {"preview": "yes"}), "[output] preview must be true or false"),
+    (
+        "checkpoint_every",
+        _set("output", {"checkpoint_every": 0}),
+        "[output] checkpoint_every must be > 0, got 0",
+    ),
     ("neighbor capacity", _set("neighbors", {"capacity": 0}), "[neighbors] capacity must be > 0"),
     (
         "wall capacity",
@@ -291,7 +296,11 @@ def test_defaults_and_sizing(tiny_dict):
     assert cfg.dt <= stable_dt(0.02, 10 * v_max, v_max, 1e-3, 1000.0)
     assert float(s.params.sand.friction_angle) == pytest.approx(math.radians(30.0))
     assert float(s.params.gravity) == pytest.approx(9.81)
-    assert s.output == {"formats": ["npz", "vtk"], "preview": True}
+    assert s.output == {
+        "formats": ["npz", "vtk", "surface"],
+        "preview": True,
+        "checkpoint_every": 10,
+    }
     kind = np.asarray(s.state.kind)
     assert set(np.unique(kind[:n])) == {1, 2} and np.all(kind[n:] == 0)
 

@@ -59,9 +59,10 @@ _SECTIONS = {
     "water": ("density", "viscosity", "artificial_viscosity", "surface_tension", "speed_of_sound"),
     "sand": ("density", "friction_angle", "cohesion", "smooth_yield", "yield_temperature"),
     "neighbors": ("capacity", "cell_capacity", "skin", "wall_capacity", "backend", "pair_sum"),
-    "output": ("formats", "preview"),
+    "output": ("formats", "preview", "checkpoint_every"),
 }
-_FORMATS = ("npz", "vtk")
+_FORMATS = ("npz", "vtk", "surface")  # "surface": meshes of the materials, 3D scenes only
+CHECKPOINT_EVERY = 10  # default frames between checkpoints
 _DEFAULT_SUPPORT = {2: 3.0, 3: 2.0}  # kernel support radius in spacings
 
 
@@ -75,7 +76,8 @@ class Scene(NamedTuple):
     frame_every      simulated time between frames [s] (an exact multiple of cfg.dt)
     steps_per_frame  time steps per frame
     n_frames         frames after the initial one; n_frames·frame_every >= duration
-    output           {"formats": list of "npz" | "vtk", "preview": bool}
+    output           {"formats": list of "npz" | "vtk" | "surface", "preview": bool,
+                     "checkpoint_every": frames between checkpoints}
     name             scene name (default output folder ./out/<name>)
     meshes           a MeshInfo per mesh body (file, faces, watertight, holes, hole-filled volume)
     """
@@ -160,7 +162,11 @@ def _build(data: dict, default_name: str, base: Path | None = None) -> Scene:
     formats = out.raw("formats", list(_FORMATS))
     if not isinstance(formats, list) or any(f not in _FORMATS for f in formats):
         raise out.fail("formats", f"must be a list drawn from {list(_FORMATS)}, got {formats!r}")
-    output = {"formats": list(dict.fromkeys(formats)), "preview": out.boolean("preview", True)}
+    output = {
+        "formats": list(dict.fromkeys(formats)),
+        "preview": out.boolean("preview", True),
+        "checkpoint_every": out.integer("checkpoint_every", CHECKPOINT_EVERY, positive=True),
+    }
 
     bodies = parse_bodies(data.get("body"), dim, lower, upper, base)
     x, v, kind = sample(bodies, lower, upper, spacing)
