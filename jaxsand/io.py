@@ -280,11 +280,11 @@ class Checkpoint(NamedTuple):
 
     state          State, all C slots
     nbrs           NeighborList carried into the next chunk
-    diagnostics    Diagnostics accumulated over the frames 1..frame
+    diagnostics    Diagnostics accumulated from the initial state to frame ``frame``
     frame          index of the last finished frame (0: the initial state)
     times          [frame + 1] simulated times of the frames 0..frame [s]
     wall_capacity  rows of wall images the run had grown to
-    fingerprint    identifies the scene's Config, Params and frame schedule
+    fingerprint    identifies the scene: its Config, Params, initial State and frame schedule
     counters       host counters by name (Python ints and floats)
     """
 
