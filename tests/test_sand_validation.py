@@ -130,9 +130,12 @@ def column_collapse(
     n_across: int = 20,
     duration: float = 1.0,
     model: str = "clusters",
+    jitter: int = 0,
 ):
     """Collapse of a column of length L0 and height a·L0 against the back wall x = 0 on the floor
-    (rough: Coulomb friction μ = tan φ). Returns ((L∞ − L0)/L0, H∞/H0, final positions)."""
+    (rough: Coulomb friction μ = tan φ), from the lattice, or with ``jitter`` = k > 0 from the
+    lattice moved by uniform offsets of up to 1e-3 Δx (seed k). Returns ((L∞ − L0)/L0, H∞/H0,
+    final positions)."""
     l0, h0 = COLLAPSE_L0, aspect * COLLAPSE_L0
     dx = l0 / n_across
     scene = sand_scene(
@@ -142,6 +145,11 @@ def column_collapse(
         friction_angle=friction_angle,
         model=model,
     )
+    if jitter:
+        offset = np.random.default_rng(jitter).uniform(-1e-3, 1e-3, scene.state.x.shape) * dx
+        alive = np.asarray(scene.state.alive)[:, None]
+        x0 = scene.state.x + jnp.asarray(np.where(alive, offset, 0.0), scene.state.x.dtype)
+        scene = scene._replace(state=scene.state._replace(x=x0))
     state, nbrs, params = start(scene)
     state, _ = advance(state, nbrs, params, scene.cfg, duration)
     x = sand_positions(state)
@@ -151,8 +159,12 @@ def column_collapse(
 @pytest.mark.parametrize("aspect", [0.5, 1.0])
 def test_column_collapse_runout_and_height(aspect):
     """(L∞ − L0)/L0 within [0.85·1.2a, 1.15·1.8a] (Lube 2005 1.2a; Lajeunesse 2005 1.8a); for
-    a = 0.5 the top of the column is left intact, H∞ = H0 within 10 %."""
-    rel_runout, rel_height, _ = column_collapse(aspect, 30.0)
+    a = 0.5 the top of the column is left intact, H∞ = H0 within 10 %. The toe of the a = 0.5
+    deposit of this model hinges on the last bit of the initial state (module docstring): its
+    runout is the mean over the lattice start and two starts jittered by 1e-3 Δx."""
+    runs = [column_collapse(aspect, 30.0, jitter=k) for k in range(3 if aspect < 0.7 else 1)]
+    rel_runout = float(np.mean([r[0] for r in runs]))
+    rel_height = runs[0][1]
     assert 0.85 * 1.2 * aspect <= rel_runout <= 1.15 * 1.8 * aspect, rel_runout
     if aspect <= 0.7:
         assert abs(rel_height - 1.0) <= 0.10, rel_height

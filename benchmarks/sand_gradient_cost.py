@@ -1,0 +1,93 @@
+"""Cost of a reverse-mode gradient through a sand rollout: time against the forward run, and peak
+memory against the number of steps.
+
+A 2D bed-and-column scene of about ``--particles`` elastoplastic sand particles runs ``--steps``
+steps (``fitting.runs.frames``, the JAX backend end to end, a Frame every ``--save-every`` steps);
+the loss is the smooth runout of the last frame. Each measurement runs in a fresh process so that
+its peak resident memory (ru_maxrss) is its own. Prints the median over ``--repeat`` runs after
+the warm-up of the forward and of the gradient, their ratio, and the peak memory of each.
+
+    python benchmarks/sand_gradient_cost.py --particles 5000 --steps 1000,2000,4000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import resource
+import subprocess
+import sys
+import time
+
+
+def measure(particles: int, steps: int, save_every: int, repeat: int, mode: str) -> dict:
+    import jax
+    import numpy as np
+
+    from fitting.profiles import smooth_runout
+    from fitting.runs import frames
+    from jaxsand import load_scene
+    from jaxsand.core.params import with_leaf
+    from jaxsand.core.state import SAND
+
+    across = round(math.sqrt(2.0 * particles))  # a column twice as wide as high
+    dx = 0.2 / across
+    scene = load_scene(
+        {
+            "domain": {"dim": 2, "lower": [0, 0], "upper": [0.6, 0.125], "spacing": dx},
+            "time": {"duration": 1.0, "frame_every": 1.0},
+            "sand": {"friction_angle": 30.0, "cohesion": 100.0},
+            "body": [{"material": "sand", "shape": "box", "lower": [0, 0], "upper": [0.2, 0.1]}],
+        }
+    )
+
+    def loss(c):
+        fr = frames(scene, with_leaf(scene.params, "sand.cohesion", c), steps, save_every)
+        return smooth_runout(fr.x[-1], fr.kind[-1], SAND, dx)
+
+    fn = jax.jit(loss) if mode == "forward" else jax.jit(jax.grad(loss))
+    jax.block_until_ready(fn(100.0))
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(100.0))
+        times.append(time.perf_counter() - t0)
+    n = int(np.sum(np.asarray(scene.state.kind) == SAND))
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # MB
+    return {"particles": n, "steps": steps, "mode": mode, "s": float(np.median(times)), "mb": rss}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--particles", type=int, default=5000)
+    ap.add_argument("--steps", default="1000,2000,4000")
+    ap.add_argument("--save-every", type=int, default=100)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--one", nargs=2, metavar=("STEPS", "MODE"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.one:
+        steps, mode = int(args.one[0]), args.one[1]
+        print(json.dumps(measure(args.particles, steps, args.save_every, args.repeat, mode)))
+        return
+    rows = []
+    for steps in (int(s) for s in args.steps.split(",")):
+        for mode in ("forward", "gradient"):
+            cmd = [sys.executable, __file__, "--particles", str(args.particles),
+                   "--save-every", str(args.save_every), "--repeat", str(args.repeat),
+                   "--one", str(steps), mode]  # fmt: skip
+            out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+            rows.append(json.loads(out.strip().splitlines()[-1]))
+            print(rows[-1], flush=True)
+    print("\n| steps | forward [s] | gradient [s] | ratio | forward MB | gradient MB |")
+    print("|---|---|---|---|---|---|")
+    for steps in sorted({r["steps"] for r in rows}):
+        f = next(r for r in rows if r["steps"] == steps and r["mode"] == "forward")
+        g = next(r for r in rows if r["steps"] == steps and r["mode"] == "gradient")
+        print(f"| {steps} | {f['s']:.2f} | {g['s']:.2f} | {g['s'] / f['s']:.2f} | "
+              f"{f['mb']:.0f} | {g['mb']:.0f} |")  # fmt: skip
+    print(f"({rows[0]['particles']} particles)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,57 @@
+"""Is the gradient informative? The reverse-mode derivative of a loss beside its secant slopes.
+
+A derivative can match a 1e-8 finite difference and still be useless to an optimiser: through a
+long collapse the loss is rough on small scales, and the derivative is the slope of the roughness.
+What a descent needs is the slope over the steps it takes. ``gradient_check`` prints the
+reverse-mode derivative of a loss with respect to one scalar parameter beside the secant slopes
+(f(θ + δ) − f(θ − δ))/(2δ) over a few step sizes δ, so a user sees, for a scene, a loss and a
+parameter, whether the gradient is informative before fitting.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+
+class GradientCheck(NamedTuple):
+    """``gradient_check``'s outcome: value f(θ), gradient df/dθ by reverse mode, steps δ [S],
+    secants [S] (central), ratios gradient/secant [S]."""
+
+    value: float
+    gradient: float
+    steps: np.ndarray
+    secants: np.ndarray
+    ratios: np.ndarray
+
+    def table(self, name: str = "θ") -> str:
+        """The check as a text table."""
+        lines = [
+            f"f({name}) = {self.value:.6g}, reverse-mode df/d{name} = {self.gradient:.6g}",
+            f"{'step':>12} {'secant':>14} {'gradient/secant':>16}",
+        ]
+        for d, s, r in zip(self.steps, self.secants, self.ratios, strict=True):
+            lines.append(f"{d:12.4g} {s:14.6g} {r:16.3f}")
+        return "\n".join(lines)
+
+
+def gradient_check(
+    loss: Callable, theta: float, steps: Sequence[float], name: str = "θ", show: bool = True
+) -> GradientCheck:
+    """Reverse-mode df/dθ of ``loss`` (a function of one scalar, e.g. a run's loss as a function
+    of ``sand.cohesion``) at ``theta`` beside the central secants over ``steps`` (in θ's units);
+    the secants' values run in one vmapped batch. Prints the table unless ``show`` is False."""
+    value, grad = jax.value_and_grad(loss)(theta)
+    d = np.asarray(steps, np.float64)
+    points = np.concatenate([theta + d, theta - d]).astype(np.float32)
+    values = np.asarray(jax.vmap(loss)(points), np.float64)
+    secants = (values[: len(d)] - values[len(d) :]) / (2.0 * d)
+    grad = float(grad)
+    ratios = np.where(secants != 0.0, grad / np.where(secants != 0.0, secants, 1.0), np.inf)
+    check = GradientCheck(float(value), grad, d, secants, ratios)
+    if show:
+        print(check.table(name))
+    return check

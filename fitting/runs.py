@@ -1,0 +1,61 @@
+"""Runs as functions of parameters: the frames of a scene's rollout, jittered starts, and a loss
+of one named parameter, ready for ``jax.grad``, ``jax.vmap`` and ``gradient_check``.
+
+Value and gradient come from the same arithmetic: the runs here use the JAX backend end to end
+(``jaxsand.backends.jax_only``). A rollout saves a Frame every ``save_every`` steps and is
+checkpointed per frame and per step (``jaxsand.rollout.rollout``), so the memory of a
+reverse-mode gradient grows with the frames plus the steps of one frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+
+from jaxsand import rollout as ro
+from jaxsand.backends import jax_only
+from jaxsand.core.params import Params, with_leaf
+from jaxsand.core.state import Frame, State
+from jaxsand.scene import Scene
+
+
+def frames(scene: Scene, params: Params, n_steps: int, save_every: int, state: State = None):
+    """The Frames [F, C, ...] of ``n_steps`` steps of ``scene`` with ``params`` (one every
+    ``save_every`` steps; F = n_steps/save_every), from ``state`` (default: the scene's)."""
+    cfg = jax_only(scene.cfg)
+    start = scene.state if state is None else state
+    s, nbrs, _ = ro.initialize(start, params, cfg)
+    _, _, out, _ = ro.rollout(s, nbrs, params, cfg, n_steps, save_every)
+    return out
+
+
+def jittered(state: State, spacing: float, amplitude: float, key) -> State:
+    """``state`` with every alive particle moved by a uniform random offset in
+    [−amplitude, amplitude]·spacing on each axis (the starts of a robustness check)."""
+    dx = jax.random.uniform(key, state.x.shape, state.x.dtype, -amplitude, amplitude) * spacing
+    return state._replace(x=jnp.where(state.alive[:, None], state.x + dx, state.x))
+
+
+def parameter_loss(
+    scene: Scene,
+    path: str,
+    loss: Callable[[Frame], jnp.ndarray],
+    n_steps: int,
+    save_every: int,
+    starts: Sequence[State] | None = None,
+) -> Callable:
+    """θ -> the mean over ``starts`` (default: the scene's own state) of loss(frames) for the run
+    whose Params leaf ``path`` (e.g. ``"sand.cohesion"``) is θ (in the leaf's units: radians,
+    Pa). ``loss`` maps the stacked Frames of a run to a scalar."""
+    states = [scene.state] if starts is None else list(starts)
+
+    def of(theta):
+        params = with_leaf(scene.params, path, theta)
+        total = 0.0
+        for s in states:
+            total = total + loss(frames(scene, params, n_steps, save_every, s))
+        return total / len(states)
+
+    return of

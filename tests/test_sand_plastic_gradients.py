@@ -1,0 +1,120 @@
+"""Gradients, recompilation and vmap of the elastoplastic sand law through the full step.
+
+The derivative of a run's loss with respect to φ and c (reverse mode, the JAX backend end to end:
+``fitting.runs``) against central differences; the secant check of ``fitting.gradient_check``
+over a whole small cohesive collapse; one compilation for new Params; a vmapped batch of Params
+equal to single runs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from test_sand_validation import sand_scene
+
+from fitting.gradient_check import gradient_check
+from fitting.profiles import height_profile, profile_loss, smooth_runout
+from fitting.runs import frames, parameter_loss
+from jaxsand import rollout as ro
+from jaxsand.core.params import with_leaf
+from jaxsand.core.state import SAND
+
+PLASTIC = "elastoplastic"
+DX = 0.01
+
+
+def small_collapse(cohesion: float):
+    """A 6 × 6 column of sand (6 cm) against the left wall, collapsing to the right."""
+    return sand_scene(
+        (0.24, 0.09), DX, [((0.0, 0.0), (0.06, 0.06))], cohesion=cohesion, model=PLASTIC
+    )
+
+
+def profiles(frame_stack, bins):
+    return jax.vmap(lambda x, k, m: height_profile(x, k, m, SAND, 1600.0, bins, 2 * DX))(
+        frame_stack.x, frame_stack.kind, frame_stack.mass
+    )
+
+
+def test_gradient_matches_central_differences():
+    """d/dφ and d/dc of a profile loss and of the smooth runout after 200 steps, reverse mode
+    against central differences in float64 (within 5 %)."""
+    with jax.enable_x64(True):
+        scene = small_collapse(40.0)
+        scene = scene._replace(
+            params=jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), scene.params),
+            state=jax.tree.map(
+                lambda a: a.astype(jnp.float64) if a.dtype == jnp.float32 else a, scene.state
+            ),
+        )
+        bins = jnp.arange(0.0, 0.24, DX) + 0.5 * DX
+        n, every = 200, 50
+        target = profiles(frames(scene, scene.params, n, every), bins) * 0.9
+
+        def observables(theta):
+            p = with_leaf(scene.params, "sand.friction_angle", theta[0])
+            p = with_leaf(p, "sand.cohesion", theta[1])
+            fr = frames(scene, p, n, every)
+            loss = profile_loss(profiles(fr, bins), target, 0.06)
+            return jnp.stack([loss, smooth_runout(fr.x[-1], fr.kind[-1], SAND, 0.5 * DX)])
+
+        theta = jnp.asarray([math.radians(30.0), 40.0])
+        jac = np.asarray(jax.jit(jax.jacrev(observables))(theta))
+        fwd = jax.jit(observables)
+        for k, eps in enumerate((1e-6, 1e-4)):
+            e = jnp.zeros(2).at[k].set(eps)
+            fd = (np.asarray(fwd(theta + e)) - np.asarray(fwd(theta - e))) / (2 * eps)
+            assert np.all(np.abs(fd) > 0), (k, fd)
+            np.testing.assert_allclose(jac[:, k], fd, rtol=0.05)
+
+
+def test_cohesion_gradient_follows_the_secant_over_a_whole_collapse():
+    """Over a whole small cohesive collapse (0.4 s, to rest), the reverse-mode d(loss)/dc of a
+    profile loss at every frame is within 35 % of the secant over ±20 Pa and has its sign
+    (``fitting.gradient_check``); the secants over ±10 and ±20 Pa agree in sign."""
+    scene = small_collapse(100.0)
+    bins = jnp.arange(0.0, 0.24, DX) + 0.5 * DX
+    n = round(0.4 / scene.cfg.dt / 10) * 10
+    target_scene = scene._replace(params=with_leaf(scene.params, "sand.cohesion", 60.0))
+    target = profiles(frames(target_scene, target_scene.params, n, n // 10), bins)
+    loss = parameter_loss(
+        scene,
+        "sand.cohesion",
+        lambda fr: profile_loss(profiles(fr, bins), target, 0.06),
+        n,
+        n // 10,
+    )
+    check = gradient_check(jax.jit(loss), 100.0, [10.0, 20.0], name="c", show=False)
+    assert np.all(check.secants > 0), check.table("c")
+    assert 0.65 <= check.ratios[-1] <= 1.35, check.table("c")
+
+
+def test_step_compiles_once_for_new_params_and_vmaps():
+    """``rollout.advance`` jitted compiles once for new φ, c and E; a vmapped batch of three
+    cohesions gives the three single runs' positions (allclose)."""
+    scene = small_collapse(0.0)
+    fn = jax.jit(ro.advance, static_argnames=("cfg", "n_steps"))
+    s0, nbrs, _ = ro.initialize_jit(scene.state, scene.params, scene.cfg)
+    a = jax.block_until_ready(fn(s0, nbrs, scene.params, scene.cfg, 20))
+    size = fn._cache_size()
+    p2 = with_leaf(scene.params, "sand.friction_angle", 0.7)
+    p2 = with_leaf(with_leaf(p2, "sand.cohesion", 200.0), "sand.youngs_modulus", 3.0e5)
+    b = jax.block_until_ready(fn(s0, nbrs, p2, scene.cfg, 20))
+    assert fn._cache_size() == size
+    assert not np.allclose(np.asarray(a[0].x), np.asarray(b[0].x))
+
+    cohesions = jnp.asarray([0.0, 150.0, 600.0])
+    cfg = scene.cfg.replace(backend="jax")  # vmap runs the JAX sums
+
+    def run(c):
+        p = with_leaf(scene.params, "sand.cohesion", c)
+        s, n, _ = ro.initialize(scene.state, p, cfg)
+        return ro.advance(s, n, p, cfg, 200)[0].x
+
+    batch = np.asarray(jax.jit(jax.vmap(run))(cohesions))
+    single = np.stack([np.asarray(jax.jit(run)(c)) for c in cohesions])
+    np.testing.assert_allclose(batch, single, atol=1e-5)
+    assert np.abs(single[0] - single[2]).max() > 1e-4  # cohesion changed the run
