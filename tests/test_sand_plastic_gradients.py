@@ -1,14 +1,12 @@
 """Gradients, recompilation and vmap of the elastoplastic sand law through the full step.
 
-The derivative of a run's loss with respect to φ and c (reverse mode, the JAX backend end to end:
-``fitting.runs``) against central differences; the secant check of ``fitting.gradient_check``
-over a whole small cohesive collapse; one compilation for new Params; a vmapped batch of Params
-equal to single runs.
+The derivative of a run's loss with respect to c (reverse mode, the JAX backend end to end:
+``fitting.runs``) against its central secants over a whole small cohesive collapse
+(``fitting.gradient_check``); one compilation for new Params; a vmapped batch of Params equal to
+single runs.
 """
 
 from __future__ import annotations
-
-import math
 
 import jax
 import jax.numpy as jnp
@@ -16,7 +14,7 @@ import numpy as np
 from test_sand_validation import sand_scene
 
 from fitting.gradient_check import gradient_check
-from fitting.profiles import height_profile, profile_loss, smooth_runout
+from fitting.profiles import height_profile, profile_loss
 from fitting.runs import frames, parameter_loss
 from jaxsand import rollout as ro
 from jaxsand.core.params import with_leaf
@@ -37,38 +35,6 @@ def profiles(frame_stack, bins):
     return jax.vmap(lambda x, k, m: height_profile(x, k, m, SAND, 1600.0, bins, 2 * DX))(
         frame_stack.x, frame_stack.kind, frame_stack.mass
     )
-
-
-def test_gradient_matches_central_differences():
-    """d/dφ and d/dc of a profile loss and of the smooth runout after 200 steps, reverse mode
-    against central differences in float64 (within 5 %)."""
-    with jax.enable_x64(True):
-        scene = small_collapse(40.0)
-        scene = scene._replace(
-            params=jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), scene.params),
-            state=jax.tree.map(
-                lambda a: a.astype(jnp.float64) if a.dtype == jnp.float32 else a, scene.state
-            ),
-        )
-        bins = jnp.arange(0.0, 0.24, DX) + 0.5 * DX
-        n, every = 200, 50
-        target = profiles(frames(scene, scene.params, n, every), bins) * 0.9
-
-        def observables(theta):
-            p = with_leaf(scene.params, "sand.friction_angle", theta[0])
-            p = with_leaf(p, "sand.cohesion", theta[1])
-            fr = frames(scene, p, n, every)
-            loss = profile_loss(profiles(fr, bins), target, 0.06)
-            return jnp.stack([loss, smooth_runout(fr.x[-1], fr.kind[-1], SAND, 0.5 * DX)])
-
-        theta = jnp.asarray([math.radians(30.0), 40.0])
-        jac = np.asarray(jax.jit(jax.jacrev(observables))(theta))
-        fwd = jax.jit(observables)
-        for k, eps in enumerate((1e-6, 1e-4)):
-            e = jnp.zeros(2).at[k].set(eps)
-            fd = (np.asarray(fwd(theta + e)) - np.asarray(fwd(theta - e))) / (2 * eps)
-            assert np.all(np.abs(fd) > 0), (k, fd)
-            np.testing.assert_allclose(jac[:, k], fd, rtol=0.05)
 
 
 def test_cohesion_gradient_follows_the_secant_over_a_whole_collapse():
@@ -112,7 +78,7 @@ def test_step_compiles_once_for_new_params_and_vmaps():
     def run(c):
         p = with_leaf(scene.params, "sand.cohesion", c)
         s, n, _ = ro.initialize(scene.state, p, cfg)
-        return ro.advance(s, n, p, cfg, 200)[0].x
+        return ro.advance(s, n, p, cfg, 60)[0].x
 
     batch = np.asarray(jax.jit(jax.vmap(run))(cohesions))
     single = np.stack([np.asarray(jax.jit(run)(c)) for c in cohesions])

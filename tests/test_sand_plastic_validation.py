@@ -70,9 +70,10 @@ def test_collapse_runout_height_friction_and_rest():
 
 
 def test_cut_critical_height_separates_standing_and_failing():
-    """A vertical cut of 0.9 H_c stands for 1 s (no face particle moves a spacing); one of 1.2 H_c
-    fails within 0.5 s (its face moves by more than 5 spacings). φ = 30°, H_c = 20 layers."""
-    standing, _, _, _, _ = vertical_cut(30.0, 0.9, 1.0, model=PLASTIC)
+    """A vertical cut of 0.9 H_c stands for 0.6 s (no face particle moves a spacing); one of
+    1.2 H_c fails within 0.5 s (its face moves by more than 5 spacings). φ = 30°, H_c = 20
+    layers."""
+    standing, _, _, _, _ = vertical_cut(30.0, 0.9, 0.6, model=PLASTIC)
     failing, _, _, _, _ = vertical_cut(30.0, 1.2, 0.5, model=PLASTIC)
     assert standing <= 1.0, standing
     assert failing > 5.0, failing

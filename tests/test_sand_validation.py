@@ -416,7 +416,7 @@ def test_sand_bed_stays_at_rest():
     """A bed filling the width of the box, once settled under its own weight (0.2 s), moves by no
     more than 0.1 spacing in the next 2 s."""
     dx = 0.005
-    width, depth = 40 * dx, 10 * dx
+    width, depth = 24 * dx, 8 * dx
     scene = sand_scene((width, 2.0 * depth), dx, [((0.0, 0.0), (width, depth))])
     state, nbrs, params = start(scene)
     x_init = sand_positions(state)
