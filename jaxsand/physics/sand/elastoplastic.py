@@ -184,9 +184,9 @@ def stress_acceleration(state: State, nbr, images: Images, stress, params: Param
         return pair(g, a_i, v_i, m_j, a_j, v_j)
 
     def image_term(g, own_i, other_j, flip):
-        (a_i, v_i), (m_j, a_j, v_j, z_j) = own_i[:2], other_j
+        (a_i, v_i, z_i), (m_j, a_j, v_j, z_j) = own_i, other_j
         r = 1.0 - 2.0 * flip  # the reflection, diagonal
-        z_image = own_i[2] - g.x_ij[..., up]
+        z_image = z_i - g.x_ij[..., up]
         lift = params.gravity * (z_image - z_j) * inv_rho
         a_image = a_j * r[..., :, None] * r[..., None, :] + lift[..., None, None] * jnp.eye(d)
         return pair(g, a_i, v_i, m_j, a_image, v_j * r)
