@@ -1,5 +1,8 @@
 """Command line: ``jaxsand run [SCENE.toml] [-o OUT] [--resume]`` and ``jaxsand render OUT``.
 
+The ``jaxsand`` console script is ``fitting.cli.main``, which adds ``fit`` and ``sweep`` to
+these commands (``parser`` and ``dispatch`` are its hooks; jaxsand never imports fitting).
+
 Without a scene file, ``run`` runs the embedded default scene (a 3D dam break). Bad input and
 failed runs exit with status 1 and a one-line message that says what to change; a run stopped
 by Ctrl-C exits with status 130 and prints the command that continues it.
@@ -21,7 +24,8 @@ from .io import OutputError
 from .scene import DEFAULT_SCENE, SceneError, load_scene
 
 
-def _parser() -> argparse.ArgumentParser:
+def parser():
+    """The argument parser of ``run`` and ``render``, and its subparsers (for more commands)."""
     parser = argparse.ArgumentParser(
         prog="jaxsand", description="Differentiable SPH simulation of water and sand."
     )
@@ -41,7 +45,7 @@ def _parser() -> argparse.ArgumentParser:
         "render", help="draw preview.png and animation.gif again from the frames of a run"
     )
     render.add_argument("out", help="output folder of a run")
-    return parser
+    return parser, sub
 
 
 def _resume_command(scene_file: str | None, out: Path) -> str:
@@ -111,9 +115,13 @@ def render(out_dir: str) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``jaxsand`` console script."""
-    args = _parser().parse_args(argv)
+def dispatch(args: argparse.Namespace) -> int:
+    """Run the command ``args`` name (``run`` or ``render``); returns the exit status."""
     if args.command == "render":
         return render(args.out)
     return run(args.scene, args.out, args.quiet, args.resume)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``run`` and ``render`` from the command line ``argv``; returns the exit status."""
+    return dispatch(parser()[0].parse_args(argv))

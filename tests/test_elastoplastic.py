@@ -153,3 +153,21 @@ def test_return_map_gradient_is_finite_at_zero_stress():
 
     g = jax.grad(f, argnums=(0, 1))(jnp.float32(0.5), jnp.float32(0.0))
     assert all(np.isfinite(float(v)) for v in g)
+
+
+def test_return_map_is_finite_at_the_apex():
+    """Hydrostatic tension at the cone's apex, I1 = k/α (a particle torn off a cohesive column),
+    stays finite for every (φ, c) although α·(k/α) rounds past k in float32 for some of them;
+    so does its gradient."""
+    phi = jnp.radians(jnp.linspace(20.0, 45.0, 251, dtype=jnp.float32))
+    c = jnp.linspace(10.0, 500.0, 251, dtype=jnp.float32)
+
+    def at_apex(phi, c):
+        alpha, k = ep.drucker_prager(phi, c)
+        out, _ = ep.return_map((k / alpha / 3.0) * jnp.eye(3), alpha, k)
+        return jnp.sum(out)
+
+    grid = jax.jit(jax.vmap(jax.vmap(at_apex, (None, 0)), (0, None)))(phi, c)
+    assert np.all(np.isfinite(np.asarray(grid)))
+    grads = jax.jit(jax.vmap(jax.grad(at_apex, argnums=(0, 1))))(phi, c)
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in grads)

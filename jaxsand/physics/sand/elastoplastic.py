@@ -109,7 +109,7 @@ def return_map(sigma, alpha, k):
     i1 = jnp.minimum(trace(sigma), apex)
     s = sigma - (trace(sigma) / 3.0)[..., None, None] * one
     sqrt_j2, _ = safe_norm(0.5 * jnp.sum(s * s, axis=(-2, -1)))
-    limit = k - alpha * i1  # >= 0
+    limit = jnp.maximum(k - alpha * i1, 0.0)  # >= 0 also where rounding puts I1 past the apex
     over = sqrt_j2 > limit
     scale = jnp.where(over, limit / jnp.where(over, sqrt_j2, 1.0), 1.0)
     return scale[..., None, None] * s + (i1 / 3.0)[..., None, None] * one, over

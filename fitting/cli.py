@@ -1,0 +1,222 @@
+"""The ``jaxsand`` console script: ``run`` and ``render`` (``jaxsand.cli``), ``fit`` and ``sweep``.
+
+    jaxsand fit SCENE.toml --target DIR_OR_CSV --params friction_angle,cohesion
+                [--init name=value ...] [-o FIT]
+    jaxsand sweep SCENE.toml --grid friction_angle=25:40:4 --grid cohesion=0:500:4 [-o SWEEP]
+
+``fit`` starts from the scene file's values (or ``--init``), compares the height profile of each
+material at every target time (a ``jaxsand run`` output folder or a CSV of measured profiles,
+``fitting.targets``) and writes FIT/result.json ``{"params", "std", "loss", ...}`` in the scene
+file's units, FIT/loss.png and FIT/profiles.png. ``sweep`` runs the scene once per set of its
+grid in vmapped batches and writes SWEEP/sweep.csv (one row per set: the parameters, the runout,
+the centroid and the final height of the sand, or of the water in a scene without sand) and
+SWEEP/heatmap.png. Bad input exits with status 1 and a one-line message.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxsand import cli as base
+from jaxsand.core.errors import SimulationError
+from jaxsand.core.state import SAND, WATER
+from jaxsand.scene import SceneError, load_scene
+
+from . import parameters as fp
+from .calibrate import OPTIMIZERS, calibrate, make_optimizer
+from .plots import plot_loss, plot_profiles, plot_sweep
+from .problem import (
+    checked,
+    densities_of,
+    make_problem,
+    profile_grid,
+    residuals,
+)
+from .profiles import centroid, smooth_runout
+from .runs import frames
+from .sweep import grid, parse_range, sweep
+from .targets import from_csv, from_run
+
+
+def _add_commands(sub) -> None:
+    fit = sub.add_parser("fit", help="fit material parameters of a scene to target profiles")
+    fit.add_argument("scene", help="scene TOML file (2D)")
+    fit.add_argument("--target", required=True, help="a jaxsand run folder or a profiles CSV")
+    fit.add_argument("--params", required=True, help="e.g. friction_angle,cohesion")
+    fit.add_argument(
+        "--init",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="start value in the scene file's units (default: the scene's)",
+    )
+    fit.add_argument("-o", "--out", default="fit", help="output folder (default: ./fit)")
+    fit.add_argument("--steps", type=int, default=40, help="most optimiser steps (40)")
+    fit.add_argument("--optimizer", choices=OPTIMIZERS, default="adam")
+    fit.add_argument("--lr", type=float, default=0.1, help="Adam's first step size (0.1)")
+    fit.add_argument("--gradient", choices=("forward", "reverse"), default="forward")
+    fit.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    sw = sub.add_parser("sweep", help="run a scene over a grid of parameter values")
+    sw.add_argument("scene", help="scene TOML file")
+    sw.add_argument("--grid", action="append", required=True, metavar="NAME=LOW:HIGH:COUNT")
+    sw.add_argument("-o", "--out", default="sweep", help="output folder (default: ./sweep)")
+    sw.add_argument("--chunk", type=int, default=None, help="sets per vmapped batch (all)")
+    sw.add_argument("-q", "--quiet", action="store_true", help="no progress")  # fmt: skip
+
+
+def _fail(message: str) -> int:
+    print(f"jaxsand: error: {message}", file=sys.stderr)
+    return 1
+
+
+def _starts(parameters, scene, given: list[str]) -> dict[str, float]:
+    """The start values: the scene's, overridden by NAME=VALUE entries of ``given``."""
+    init = {p.name: p.value(scene.params) for p in parameters}
+    for item in given:
+        name, sep, value = item.partition("=")
+        if not sep or name not in init:
+            raise ValueError(f"--init {item!r}: write NAME=VALUE with NAME one of {list(init)}")
+        try:
+            init[name] = float(value)
+        except ValueError:
+            raise ValueError(f"--init {item!r}: VALUE must be a number") from None
+    return init
+
+
+def _target(path: str, scene):
+    bins, width = profile_grid(scene)
+    p = Path(path)
+    if p.is_dir():
+        return from_run(p, bins, width, densities_of(scene))
+    if p.is_file():
+        return from_csv(p, bins, width)
+    raise ValueError(f"target {path!r} is neither a run's output folder nor a CSV file")
+
+
+def fit(args: argparse.Namespace) -> int:
+    """``jaxsand fit``; returns the exit status."""
+    try:
+        scene = load_scene(args.scene)
+        parameters = fp.lookup(args.params)
+        init = _starts(parameters, scene, args.init)
+        problem = make_problem(scene, parameters, _target(args.target, scene))
+        for p in parameters:
+            p.transform.check(p.name, init[p.name])
+        problem = checked(problem, [init[p.name] for p in parameters])
+    except (SceneError, ValueError, SimulationError) as e:
+        return _fail(str(e))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    result = calibrate(
+        lambda v: residuals(problem, v),
+        parameters,
+        init,
+        optimizer=make_optimizer(args.optimizer, args.lr, args.steps, 1.0),
+        max_steps=args.steps,
+        gradient=args.gradient,
+        n_independent=problem.n_independent,
+        progress=not args.quiet,
+    )
+    summary = {
+        "params": result.values,
+        "std": result.std,
+        "loss": result.loss,
+        "units": {p.name: p.unit for p in parameters},
+        "init": init,
+        "path": result.path,
+        "steps": result.steps,
+        "converged": result.converged,
+        "skipped": result.skipped,
+        "optimizer": args.optimizer,
+        "gradient": args.gradient,
+        "target": problem.target.source,
+        "wall_s": result.wall_s,
+    }
+    (out / "result.json").write_text(json.dumps(summary, indent=2) + "\n")
+    shape = problem.target.profiles.shape
+    fitted = problem.target.profiles + problem.scale * result.residuals.reshape(shape)
+    plot_loss(result, out / "loss.png")
+    plot_profiles(problem.target, fitted, out / "profiles.png", result.values)
+    shown = ", ".join(
+        f"{p.name} = {result.values[p.name]:.4g} ± {result.std[p.name]:.2g} {p.unit}"
+        for p in parameters
+    )
+    print(f"{shown} (loss {min(result.loss):.3g}, {result.steps} steps, {result.wall_s:.0f} s)")
+    print(f"wrote {out / 'result.json'}, {out / 'loss.png'}, {out / 'profiles.png'}")
+    return 0
+
+
+def observables(scene, values, parameters) -> dict[str, jnp.ndarray]:
+    """The sweep's measures of the scene's run to its duration with ``parameters`` at
+    ``values`` [P]: the smooth runout, the centroid's x and the largest height of the sand (or
+    of the water in a scene without sand) at the end [m]."""
+    kind = SAND if np.any(np.asarray(scene.state.kind) == SAND) else WATER
+    n = scene.n_frames * scene.steps_per_frame
+    fr = frames(scene, fp.apply(scene.params, parameters, values), n, n)
+    x, k, m = fr.x[-1], fr.kind[-1], fr.mass[-1]
+    up = scene.cfg.dim - 1
+    top = jnp.max(jnp.where(k == kind, x[:, up], -jnp.inf)) + 0.5 * scene.cfg.spacing
+    return {
+        "runout": smooth_runout(x, k, kind, scene.cfg.spacing) + 0.5 * scene.cfg.spacing,
+        "centroid_x": centroid(x, k, m, kind)[0],
+        "height": top - scene.cfg.lower[up],
+    }
+
+
+def sweep_command(args: argparse.Namespace) -> int:
+    """``jaxsand sweep``; returns the exit status."""
+    try:
+        scene = load_scene(args.scene)
+        axes = dict(parse_range(g) for g in args.grid)
+        if len(axes) != len(args.grid):
+            raise ValueError("a parameter is given two --grid ranges")
+        parameters = fp.lookup(list(axes))
+        for p in parameters:
+            lo, hi = float(axes[p.name].min()), float(axes[p.name].max())
+            if p.name == "friction_angle" and not 0.0 < lo <= hi < 90.0:
+                raise ValueError(f"friction_angle must stay in (0, 90) degrees, got {lo:g}:{hi:g}")
+            if lo < 0.0:
+                raise ValueError(f"{p.name} must be >= 0, got {lo:g}")
+    except (SceneError, ValueError) as e:
+        return _fail(str(e))
+    sets = grid(axes)
+    names = list(axes)
+    values = np.stack([sets[n] for n in names], axis=1)
+
+    def show(done, total):
+        if not args.quiet:
+            print(f"sweep: {done}/{total} sets", flush=True)
+
+    result = sweep(lambda v: observables(scene, v, parameters), values, args.chunk, progress=show)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    measures = list(result)
+    with open(out / "sweep.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(
+            [f"{n} [{fp.PARAMETERS[n].unit}]" for n in names] + [f"{m} [m]" for m in measures]
+        )
+        for i in range(len(values)):
+            w.writerow([f"{v:.6g}" for v in values[i]] + [f"{result[m][i]:.6g}" for m in measures])
+    plot_sweep(axes, result["runout"], out / "heatmap.png", "runout [m]")
+    print(f"wrote {out / 'sweep.csv'}, {out / 'heatmap.png'} ({len(values)} sets)")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``jaxsand`` console script."""
+    parser, sub = base.parser()
+    _add_commands(sub)
+    args = parser.parse_args(argv)
+    if args.command == "fit":
+        return fit(args)
+    if args.command == "sweep":
+        return sweep_command(args)
+    return base.dispatch(args)

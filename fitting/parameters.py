@@ -1,0 +1,109 @@
+"""The parameters a fit can learn: their names in a scene file, their Params leaves, their units,
+and the transforms that let an optimiser move them freely.
+
+An optimiser steps in an unconstrained coordinate u; a ``Transform`` maps u to the parameter's
+value and back. Cohesion (and permeability) are positive and span decades, so u = log(value/unit)
+and one step changes them by a share of themselves; the friction angle lives in an interval, so
+u is the logit of its place in (lower, upper). Values are in the scene file's units (degrees,
+Pa, m²); ``Parameter.to_leaf`` turns them into the Params leaf's (radians, Pa, m²).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxsand.core.params import Params, leaf, with_leaf
+
+
+class Log(NamedTuple):
+    """value = unit · exp(u), for a positive parameter; ``unit`` [the value's units] sets u = 0."""
+
+    unit: float = 1.0
+
+    def forward(self, u):
+        return self.unit * jnp.exp(u)
+
+    def inverse(self, value):
+        return jnp.log(jnp.asarray(value) / self.unit)
+
+    def check(self, name: str, value: float) -> None:
+        if not value > 0.0:
+            raise ValueError(
+                f"{name} starts at {value:g}, but it is fitted on a log scale and must start "
+                f"above 0: give a start with --init {name}=VALUE (e.g. {name}=100)"
+            )
+
+
+class Bounded(NamedTuple):
+    """value = lower + (upper − lower) · sigmoid(u), for a parameter inside (lower, upper)."""
+
+    lower: float
+    upper: float
+
+    def forward(self, u):
+        return self.lower + (self.upper - self.lower) * jax.nn.sigmoid(u)
+
+    def inverse(self, value):
+        s = (jnp.asarray(value) - self.lower) / (self.upper - self.lower)
+        return jnp.log(s) - jnp.log1p(-s)
+
+    def check(self, name: str, value: float) -> None:
+        if not self.lower < value < self.upper:
+            raise ValueError(
+                f"{name} starts at {value:g}, outside the interval ({self.lower:g}, "
+                f"{self.upper:g}) it is fitted in; give a start inside it with --init"
+            )
+
+
+class Parameter(NamedTuple):
+    """A fittable parameter: its scene-file ``name`` and ``unit``, its Params ``path``, the
+    factor from the scene's unit to the leaf's (``to_leaf``: π/180 for degrees) and its
+    ``transform``."""
+
+    name: str
+    path: str
+    unit: str
+    to_leaf: float
+    transform: Log | Bounded
+
+    def value(self, params: Params) -> float:
+        """The parameter's value in ``params``, in the scene file's unit."""
+        return float(leaf(params, self.path)) / self.to_leaf
+
+    def set(self, params: Params, value) -> Params:
+        """``params`` with this parameter at ``value`` (scene units; traced or not)."""
+        return with_leaf(params, self.path, value * self.to_leaf)
+
+
+PARAMETERS = {
+    "friction_angle": Parameter(
+        "friction_angle", "sand.friction_angle", "deg", math.pi / 180.0, Bounded(5.0, 60.0)
+    ),
+    "cohesion": Parameter("cohesion", "sand.cohesion", "Pa", 1.0, Log(100.0)),
+}
+
+
+def lookup(names) -> tuple[Parameter, ...]:
+    """The Parameters named in ``names`` (a sequence or a comma-separated string); an unknown or
+    repeated name is a ValueError that lists the known ones."""
+    if isinstance(names, str):
+        names = [n.strip() for n in names.split(",") if n.strip()]
+    if not names:
+        raise ValueError(f"no parameter named; choose from {sorted(PARAMETERS)}")
+    unknown = [n for n in names if n not in PARAMETERS]
+    if unknown:
+        raise ValueError(f"unknown parameter(s) {unknown}; choose from {sorted(PARAMETERS)}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"a parameter is named twice in {list(names)}")
+    return tuple(PARAMETERS[n] for n in names)
+
+
+def apply(params: Params, parameters, values) -> Params:
+    """``params`` with each of ``parameters`` set to the matching entry of ``values`` [P]."""
+    for i, p in enumerate(parameters):
+        params = p.set(params, values[i])
+    return params

@@ -1,0 +1,170 @@
+"""A fit's problem: a scene, the parameters to learn and a target, as a residual function.
+
+The residuals are the differences of the simulated and the target height profiles of each
+material at each target time over the floor points, in units of the scene's initial height
+(``Problem.scale``): r(θ) [M·F·B]; the loss is their mean square. The simulation runs the scene
+from its initial state on the JAX backend end to end (``fitting.runs.frames``: value and
+gradient from the same arithmetic) to the last target time, saving a Frame at every frame time
+of the scene; a target time must be one of them.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxsand import rollout as ro
+from jaxsand.backends import jax_only
+from jaxsand.core import errors
+from jaxsand.core.params import Params
+from jaxsand.driver import more_wall_rows
+from jaxsand.physics.water import IMAGE_OVERFLOW
+from jaxsand.scene import Scene
+
+from .parameters import Parameter, apply
+from .profiles import height_profile
+from .runs import frames
+from .targets import KINDS, Target, floor_bins
+
+SMOOTHING = 2.0  # the profiles' Gaussian width in initial spacings (fitting.profiles)
+
+
+class Problem(NamedTuple):
+    """What ``residuals`` needs: the ``scene``, the ``parameters`` [P] to learn, the ``target``,
+    the ``n_steps`` to its last time with a Frame every ``save_every`` steps, the rollout frames
+    ``picked`` [F] that the target times are, the materials' kinds [M] and densities [M], and
+    the profiles' ``scale`` [m]."""
+
+    scene: Scene
+    parameters: tuple[Parameter, ...]
+    target: Target
+    n_steps: int
+    save_every: int
+    picked: tuple[int, ...]
+    kinds: tuple[int, ...]
+    densities: tuple[float, ...]
+    scale: float
+
+    @property
+    def n_residuals(self) -> int:
+        return int(np.prod(self.target.profiles.shape))
+
+    @property
+    def n_independent(self) -> float:
+        """The number of independent residuals: the profiles are smoothed by a Gaussian of
+        standard deviation w, whose correlation length is 2√π w, so a profile of length L holds
+        about L/(2√π w) independent values (at least one per profile)."""
+        t = self.target
+        length = float(t.bins[-1] - t.bins[0])
+        per_profile = max(1.0, length / (2.0 * math.sqrt(math.pi) * t.width))
+        return per_profile * t.profiles.shape[0] * t.profiles.shape[1]
+
+
+def profile_grid(scene: Scene) -> tuple[np.ndarray, float]:
+    """The floor points and smoothing width of a scene's profiles: width ``SMOOTHING`` initial
+    spacings, points every half width across the domain."""
+    width = SMOOTHING * scene.cfg.spacing
+    return floor_bins(scene.cfg.lower[0], scene.cfg.upper[0], width), width
+
+
+def densities_of(scene: Scene) -> dict[str, float]:
+    """The rest densities of the scene's materials {name: kg/m³}."""
+    return {"water": float(scene.params.water.density), "sand": float(scene.params.sand.density)}
+
+
+def make_problem(scene: Scene, parameters, target: Target) -> Problem:
+    """The Problem of fitting ``parameters`` of ``scene`` to ``target``. A target with another
+    material than the scene's or a time that is not a frame time of the scene is a ValueError
+    that says so."""
+    if scene.cfg.dim != 2:
+        raise ValueError("a fit compares height profiles along the floor of a 2D scene (dim = 2)")
+    kinds = np.asarray(scene.state.kind)
+    present = {m for m, k in KINDS.items() if np.any(kinds == k)}
+    if set(target.materials) - present:
+        raise ValueError(
+            f"the target has profiles of {list(target.materials)}, but the scene holds "
+            f"{sorted(present)}; fit a scene with the same materials"
+        )
+    k = np.round(np.asarray(target.times) / scene.frame_every).astype(int)
+    off = np.abs(k * scene.frame_every - target.times) > 1e-6 + 1e-3 * scene.cfg.dt
+    if np.any(off) or np.any(k < 1):
+        bad = [float(t) for t, o, kk in zip(target.times, off, k, strict=True) if o or kk < 1]
+        raise ValueError(
+            f"target times {bad} s are not frame times of the scene (every "
+            f"{scene.frame_every:g} s from {scene.frame_every:g} s); set [time] frame_every so "
+            "that every target time is a multiple of it"
+        )
+    up = scene.cfg.dim - 1
+    x = np.asarray(scene.state.x)[kinds != 0]
+    scale = float(x[:, up].max() - scene.cfg.lower[up] + 0.5 * scene.cfg.spacing)
+    dens = densities_of(scene)
+    return Problem(
+        scene=scene,
+        parameters=tuple(parameters),
+        target=target,
+        n_steps=int(k.max()) * scene.steps_per_frame,
+        save_every=scene.steps_per_frame,
+        picked=tuple(int(i) - 1 for i in k),
+        kinds=tuple(KINDS[m] for m in target.materials),
+        densities=tuple(dens[m] for m in target.materials),
+        scale=scale,
+    )
+
+
+def checked(problem: Problem, values, margin: float = 1.5) -> Problem:
+    """``problem`` with room for the run at ``values`` [P]: the run is made once (forward), its
+    wall-image rows grown as ``jaxsand.simulate`` grows them, then given ``margin`` times the
+    rows it needed (the fit's other runs move particles elsewhere); any other raised flag is a
+    ``SimulationError`` that says what to change. A fit checks its start and its result."""
+    scene = problem.scene
+    params = apply(scene.params, problem.parameters, jnp.asarray(values, jnp.float32))
+    cfg = jax_only(scene.cfg)
+    while True:
+        s, nbrs, _ = ro.initialize_jit(scene.state, params, cfg)
+        *_, diag = ro.rollout_jit(s, nbrs, params, cfg, problem.n_steps, problem.save_every)
+        if errors.raised(diag) & IMAGE_OVERFLOW:
+            cfg = more_wall_rows(cfg, jax.tree.map(lambda a: np.max(np.asarray(a)), diag))
+            continue
+        errors.check(diag, cfg, "the fit's run")
+        break
+    rows = int(np.max(np.asarray(diag["densities"].wall_images)))
+    if rows * margin > cfg.neighbors.wall_capacity:
+        most = (2**cfg.dim - 1) * cfg.capacity  # rows that can never overflow
+        cfg = cfg.replace(neighbors={"wall_capacity": min(math.ceil(rows * margin), most)})
+    return problem._replace(scene=scene._replace(cfg=cfg))
+
+
+def simulated_profiles(problem: Problem, params: Params) -> jnp.ndarray:
+    """The height profiles [M, F, B] of the run with ``params`` at the target's times."""
+    fr = frames(problem.scene, params, problem.n_steps, problem.save_every)
+    picked = jnp.asarray(problem.picked)
+    x, kind, mass = fr.x[picked], fr.kind[picked], fr.mass[picked]
+    bins = jnp.asarray(problem.target.bins, jnp.float32)
+    w = problem.target.width
+    return jnp.stack(
+        [
+            jax.vmap(lambda a, b, c, k=k, r=r: height_profile(a, b, c, k, r, bins, w))(
+                x, kind, mass
+            )
+            for k, r in zip(problem.kinds, problem.densities, strict=True)
+        ]
+    )
+
+
+def residuals(problem: Problem, values) -> jnp.ndarray:
+    """r(θ) [M·F·B]: simulated minus target profiles over ``problem.scale``, for the parameters
+    at ``values`` [P] (scene units)."""
+    params = apply(problem.scene.params, problem.parameters, values)
+    sim = simulated_profiles(problem, params)
+    target = jnp.asarray(problem.target.profiles, jnp.float32)
+    return ((sim - target) / problem.scale).ravel()
+
+
+def loss(problem: Problem, values) -> jnp.ndarray:
+    """The fit's loss: the mean square of ``residuals``."""
+    r = residuals(problem, values)
+    return jnp.mean(r * r)

@@ -1,0 +1,153 @@
+"""`jaxsand fit` and `jaxsand sweep` on a tiny 2D sand column: what they write, and a clear error
+for each bad input (a table)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fitting import cli
+from jaxsand import driver, load_scene
+
+JAXSAND = str(Path(sys.executable).with_name("jaxsand"))
+
+COLUMN = """
+name = "tiny_column"
+[domain]
+dim = 2
+lower = [0.0, 0.0]
+upper = [0.2, 0.06]
+spacing = 0.01
+[time]
+duration = 0.1
+frame_every = 0.05
+[water]
+speed_of_sound = 7.0
+[sand]
+friction_angle = {phi}
+cohesion = {c}
+[[body]]
+material = "sand"
+shape = "box"
+lower = [0.0, 0.0]
+upper = [0.05, 0.04]
+[output]
+formats = ["npz"]
+preview = false
+"""
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """The tiny column's scene file (φ 30°, c 50 Pa), a run of it at φ 34° as a target folder,
+    a target CSV, a water scene and a 3D scene."""
+    root = tmp_path_factory.mktemp("fit")
+    scene = root / "column.toml"
+    scene.write_text(COLUMN.format(phi=30.0, c=50.0))
+    truth = root / "truth.toml"
+    truth.write_text(COLUMN.format(phi=34.0, c=50.0))
+    driver.simulate(load_scene(truth), root / "target", progress=False)
+    good = root / "profiles.csv"
+    good.write_text("t,material,x,h\n0.05,sand,0.0,0.04\n0.05,sand,0.05,0.04\n0.05,sand,0.06,0\n")
+    water = root / "water.csv"
+    water.write_text("t,material,x,h\n0.05,water,0.0,0.04\n0.05,water,0.1,0.0\n")
+    late = root / "late.csv"
+    late.write_text("t,material,x,h\n0.07,sand,0.0,0.04\n0.07,sand,0.1,0.0\n")
+    columns = root / "columns.csv"
+    columns.write_text("time,what,x\n0.05,sand,0.0\n")
+    wide = root / "wide.csv"
+    wide.write_text("t,material,x,h\n0.05,sand,-0.5,0.04\n0.05,sand,0.5,0.0\n")
+    three = root / "three.toml"
+    three.write_text(
+        COLUMN.format(phi=30.0, c=50.0)
+        .replace("dim = 2", "dim = 3")
+        .replace("[0.0, 0.0]", "[0.0, 0.0, 0.0]")
+        .replace("[0.2, 0.06]", "[0.2, 0.06, 0.06]")
+        .replace("[0.05, 0.04]", "[0.05, 0.04, 0.04]")
+    )
+    return {
+        "scene": scene, "target": root / "target", "csv": good, "water": water, "late": late,
+        "columns": columns, "wide": wide, "three": three, "missing": root / "none.csv",
+    }  # fmt: skip
+
+
+def test_fit_writes_result_loss_and_profile_plots(files, tmp_path):
+    """A fit of φ to the run at 34° from 30° (4 Adam steps) writes result.json keyed by the name
+    given, in degrees, with a finite std and one loss per step, that moved φ towards 34°."""
+    out = tmp_path / "fit"
+    args = ["--params", "friction_angle", "--steps", "4", "-q", "-o", str(out)]
+    status = cli.main(["fit", str(files["scene"]), "--target", str(files["target"]), *args])
+    assert status == 0
+    result = json.loads((out / "result.json").read_text())
+    assert set(result["params"]) == set(result["std"]) == {"friction_angle"}
+    assert len(result["loss"]) == result["steps"] == 4
+    assert result["init"]["friction_angle"] == pytest.approx(30.0, abs=1e-4)
+    assert 30.5 < result["params"]["friction_angle"] < 38.0
+    assert np.isfinite(result["std"]["friction_angle"])
+    assert (out / "loss.png").stat().st_size > 0 and (out / "profiles.png").stat().st_size > 0
+
+
+def test_sweep_writes_one_row_per_set_and_a_heatmap(files, tmp_path):
+    """A 2 × 2 sweep over (φ, c) writes four rows whose runout falls as φ rises."""
+    out = tmp_path / "sweep"
+    status = cli.main(["sweep", str(files["scene"]), "--grid", "friction_angle=25:40:2",
+                       "--grid", "cohesion=0:50:2", "-q", "-o", str(out)])  # fmt: skip
+    assert status == 0
+    rows = list(csv.DictReader(open(out / "sweep.csv")))
+    assert len(rows) == 4
+    assert set(rows[0]) == {"friction_angle [deg]", "cohesion [Pa]", "runout [m]",
+                            "centroid_x [m]", "height [m]"}  # fmt: skip
+    runout = {(float(r["friction_angle [deg]"]), float(r["cohesion [Pa]"])): float(r["runout [m]"])
+              for r in rows}  # fmt: skip
+    assert runout[(25.0, 0.0)] > runout[(40.0, 0.0)]
+    assert (out / "heatmap.png").stat().st_size > 0
+
+
+BAD = [
+    (["fit", "{scene}", "--target", "{target}", "--params", "density"], "unknown parameter"),
+    (["fit", "{scene}", "--target", "{target}", "--params", "cohesion,cohesion"], "named twice"),
+    (["fit", "{scene}", "--target", "{target}", "--params", "cohesion", "--init", "c=3"],
+     "NAME=VALUE"),
+    (["fit", "{scene}", "--target", "{target}", "--params", "cohesion", "--init", "cohesion=x"],
+     "must be a number"),
+    (["fit", "{scene}", "--target", "{target}", "--params", "cohesion", "--init", "cohesion=0"],
+     "log scale"),
+    (["fit", "{scene}", "--target", "{target}", "--params", "friction_angle", "--init",
+      "friction_angle=75"], "outside the interval"),
+    (["fit", "{scene}", "--target", "{missing}", "--params", "cohesion"], "neither"),
+    (["fit", "{scene}", "--target", "{water}", "--params", "cohesion"], "same materials"),
+    (["fit", "{scene}", "--target", "{late}", "--params", "cohesion"], "not frame times"),
+    (["fit", "{scene}", "--target", "{columns}", "--params", "cohesion"], "needs the columns"),
+    (["fit", "{scene}", "--target", "{wide}", "--params", "cohesion"], "outside the scene"),
+    (["fit", "{three}", "--target", "{csv}", "--params", "cohesion"], "2D scene"),
+    (["fit", "{missing}", "--target", "{csv}", "--params", "cohesion"], "cannot read scene"),
+    (["sweep", "{scene}", "--grid", "cohesion=0:500"], "NAME=LOW:HIGH:COUNT"),
+    (["sweep", "{scene}", "--grid", "cohesion=500:0:3"], "HIGH > LOW"),
+    (["sweep", "{scene}", "--grid", "porosity=0:1:3"], "unknown parameter"),
+    (["sweep", "{scene}", "--grid", "friction_angle=10:95:3"], "(0, 90)"),
+    (["sweep", "{scene}", "--grid", "cohesion=-5:5:3"], ">= 0"),
+    (["sweep", "{scene}", "--grid", "cohesion=0:5:3", "--grid", "cohesion=0:9:2"], "two --grid"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("args, message", BAD, ids=[" ".join(a[2:]) for a, _ in BAD])
+def test_bad_input_is_a_clear_error(files, args, message, capsys, tmp_path):
+    argv = [a.format(**files) for a in args] + ["-q", "-o", str(tmp_path / "o")]
+    assert cli.main(argv) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("jaxsand: error:") and message in err, err
+
+
+def test_console_script_has_fit_and_sweep(files):
+    """The installed `jaxsand` command knows fit and sweep (a bad grid fails before any run)."""
+    proc = subprocess.run([JAXSAND, "sweep", str(files["scene"]), "--grid", "cohesion=1:0:2"],
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 1 and "HIGH > LOW" in proc.stderr
+    proc = subprocess.run([JAXSAND, "--help"], capture_output=True, text=True, timeout=300)
+    assert all(c in proc.stdout for c in ("run", "render", "fit", "sweep"))
