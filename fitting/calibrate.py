@@ -4,13 +4,21 @@ The optimiser moves the parameters' unconstrained coordinates u (``fitting.param
 for cohesion, a logit for the friction angle). The default is Adam on a cosine-decaying step,
 after clipping the gradient's norm, wrapped in ``optax.apply_if_finite`` so that a step whose
 loss or gradient is not finite is skipped (and counted). The descent stops early when the best
-loss has not fallen by ``rtol`` of itself over ``patience`` steps, and returns the best values it
-visited.
+loss has not fallen by ``rtol`` of itself over ``patience`` steps, or when a step moves no
+coordinate u by more than ``xtol`` (1e-3: 0.1 % of a cohesion, 0.014° of a friction angle near
+30°), and returns the best values it visited.
 
 Gradients: with few parameters (a fit learns two or three) forward mode is cheaper than reverse
 mode through a long rollout and yields the Jacobian J of the residuals, so ``gradient="forward"``
 (the default) computes J by ``jax.jacfwd`` and ∇L = 2 Jᵀr / N; ``"reverse"`` uses
 ``jax.value_and_grad``. Both differentiate the same JAX code as the value.
+
+Where the loss is rough on small scales (a cohesive collapse: the tension cut tears particles off
+at thresholds, and the loss of a whole run to rest wiggles at the scale of tenths of a degree),
+the exact derivative is the slope of the wiggles, not the trend. ``gradient="secant"`` is the
+smoothed estimate: J by central secants over ±``secant_step`` in u (0.05: 5 % of a cohesion,
+about 0.7° of a friction angle near 30°), from 2P + 1 runs made in one vmapped batch; it is the
+derivative of the loss averaged over that step, which is what a descent over such steps needs.
 
 The standard deviations are the Gauss–Newton (Laplace) estimate at the result: with J the
 Jacobian of the residuals with respect to the parameters (scene units) and σ² = Σ r² / (n − P)
@@ -93,6 +101,7 @@ def gauss_newton(damping: float = 1e-3, max_step: float = 0.3):
 
 
 OPTIMIZERS = ("adam", "gauss-newton")
+GRADIENTS = ("forward", "secant", "reverse")
 
 
 def make_optimizer(name: str, learning_rate: float, max_steps: int, clip: float):
@@ -109,10 +118,16 @@ def _to_values(parameters, u):
     return jnp.stack([p.transform.forward(u[i]) for i, p in enumerate(parameters)])
 
 
-def loss_and_gradient(residual_fn: Callable, parameters, gradient: str = "forward"):
+SECANT_STEP = 0.05  # the secant gradient's half-step in the unconstrained coordinates u
+
+
+def loss_and_gradient(
+    residual_fn: Callable, parameters, gradient: str = "forward", secant_step: float = SECANT_STEP
+):
     """u [P] -> (L(u), ∇_u L [P], J [N, P] or None, r [N] or None) with L the mean square of
     ``residual_fn`` (of values [P] in scene units), jitted; ``gradient`` "forward" (jacfwd, with
-    the Jacobian and residuals) or "reverse" (value_and_grad, without)."""
+    the Jacobian and residuals), "secant" (central secants over ±secant_step in u, from one
+    vmapped batch of 2P + 1 runs) or "reverse" (value_and_grad, without J and r)."""
 
     def resid_u(u):
         return residual_fn(_to_values(parameters, u))
@@ -123,6 +138,16 @@ def loss_and_gradient(residual_fn: Callable, parameters, gradient: str = "forwar
             jac, r = jax.jacfwd(lambda a: (resid_u(a), resid_u(a)), has_aux=True)(u)
             return jnp.mean(r * r), 2.0 * (jac.T @ r) / r.size, jac, r
 
+    elif gradient == "secant":
+
+        def fn(u):
+            steps = secant_step * jnp.eye(u.shape[0], dtype=u.dtype)
+            points = jnp.concatenate([u[None, :], u + steps, u - steps])
+            rs = jax.vmap(resid_u)(points)
+            r, p = rs[0], u.shape[0]
+            jac = ((rs[1 : 1 + p] - rs[1 + p :]) / (2.0 * secant_step)).T
+            return jnp.mean(r * r), 2.0 * (jac.T @ r) / r.size, jac, r
+
     elif gradient == "reverse":
 
         def fn(u):
@@ -130,7 +155,7 @@ def loss_and_gradient(residual_fn: Callable, parameters, gradient: str = "forwar
             return value, grad, None, None
 
     else:
-        raise ValueError(f'gradient must be "forward" or "reverse", got {gradient!r}')
+        raise ValueError(f"gradient must be one of {list(GRADIENTS)}, got {gradient!r}")
     return jax.jit(fn)
 
 
@@ -157,6 +182,7 @@ def calibrate(
     clip: float = 1.0,
     rtol: float = 1e-3,
     patience: int = 6,
+    xtol: float = 1e-3,
     gradient: str = "forward",
     n_independent: float | None = None,
     progress: bool = True,
@@ -205,7 +231,8 @@ def calibrate(
         bar.set_postfix(loss=f"{loss:.3g}", **{n: f"{v:.4g}" for n, v in path[-1].items()})
         if callback is not None:
             callback(step, path[-1], loss)
-        if since >= patience:
+        moved = float(jnp.max(jnp.abs(u_next - u)))
+        if since >= patience or (finite and moved < xtol):
             converged = True
             break
         u, state = u_next, state_next

@@ -30,7 +30,7 @@ from jaxsand.core.state import SAND, WATER
 from jaxsand.scene import SceneError, load_scene
 
 from . import parameters as fp
-from .calibrate import OPTIMIZERS, calibrate, make_optimizer
+from .calibrate import GRADIENTS, OPTIMIZERS, calibrate, make_optimizer
 from .plots import plot_loss, plot_profiles, plot_sweep
 from .problem import (
     checked,
@@ -61,7 +61,12 @@ def _add_commands(sub) -> None:
     fit.add_argument("--steps", type=int, default=40, help="most optimiser steps (40)")
     fit.add_argument("--optimizer", choices=OPTIMIZERS, default="adam")
     fit.add_argument("--lr", type=float, default=0.1, help="Adam's first step size (0.1)")
-    fit.add_argument("--gradient", choices=("forward", "reverse"), default="forward")
+    fit.add_argument(
+        "--gradient",
+        choices=GRADIENTS,
+        default="forward",
+        help="forward mode (default), secant (smoothed) or reverse mode",
+    )
     fit.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     sw = sub.add_parser("sweep", help="run a scene over a grid of parameter values")
     sw.add_argument("scene", help="scene TOML file")

@@ -1,21 +1,21 @@
 """Pictures of a fit and a sweep: the loss over the steps, fitted against target profiles, and a
-heatmap (or curve) of a sweep's measure over its grid (matplotlib, written as PNG)."""
+heatmap (or curve) of a sweep's measure over its grid (matplotlib figures written as PNG, without
+pyplot, so that importing this module leaves a notebook's backend alone)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import numpy as np
+from matplotlib.figure import Figure
 
 
 def plot_loss(result, path: str | Path) -> None:
     """The loss at each step of a Calibration (log scale), and each parameter's path."""
     names = list(result.values)
-    fig, axes = plt.subplots(1, 1 + len(names), figsize=(4 * (1 + len(names)), 3.2))
+    fig = Figure(figsize=(4 * (1 + len(names)), 3.2))
+    axes = fig.subplots(1, 1 + len(names))
     axes[0].semilogy(np.arange(len(result.loss)), result.loss, "o-", ms=3)
     axes[0].set(xlabel="step", ylabel="loss", title="loss")
     for ax, n in zip(axes[1:], names, strict=True):
@@ -24,14 +24,14 @@ def plot_loss(result, path: str | Path) -> None:
         ax.set(xlabel="step", title=f"{n} = {result.values[n]:.4g} ± {result.std[n]:.2g}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def plot_profiles(target, fitted: np.ndarray, path: str | Path, values: dict | None = None):
     """Target (dashed) and fitted (solid) height profiles [M, F, B] at every target time."""
     m_count = len(target.materials)
-    fig, axes = plt.subplots(m_count, 1, figsize=(7, 3 * m_count), squeeze=False)
-    colors = plt.cm.viridis(np.linspace(0.0, 0.9, len(target.times)))
+    fig = Figure(figsize=(7, 3 * m_count))
+    axes = fig.subplots(m_count, 1, squeeze=False)
+    colors = matplotlib.colormaps["viridis"](np.linspace(0.0, 0.9, len(target.times)))
     for a, material in enumerate(target.materials):
         ax = axes[a, 0]
         for f, t in enumerate(target.times):
@@ -44,14 +44,14 @@ def plot_profiles(target, fitted: np.ndarray, path: str | Path, values: dict | N
         ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def plot_sweep(axes: dict, measure: np.ndarray, path: str | Path, label: str) -> None:
     """A sweep's ``measure`` [B] over its grid ``axes`` {name: values} (the last axis fastest):
     a heatmap over two parameters, a curve over one."""
     names = list(axes)
-    fig, ax = plt.subplots(figsize=(5.5, 4.2))
+    fig = Figure(figsize=(5.5, 4.2))
+    ax = fig.subplots()
     if len(names) == 1:
         ax.plot(axes[names[0]], measure, "o-")
         ax.set(xlabel=names[0], ylabel=label)
@@ -68,4 +68,3 @@ def plot_sweep(axes: dict, measure: np.ndarray, path: str | Path, label: str) ->
     ax.set_title(label)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)

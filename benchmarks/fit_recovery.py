@@ -1,0 +1,154 @@
+"""Synthetic recovery of φ and c by ``fitting.calibrate`` (one at a time and jointly, targets at the
+fit's resolution and at 1.5 times it), the secant check of the fit's loss, and the wall time of a
+joint ``jaxsand fit`` of the ≥ 1,000-particle column.
+
+The scene is examples/sand_column_fit_2d.toml at ``--spacing`` (the CLI case at its own 0.0043 m,
+1058 particles). A target is the run at the true values (φ 32°, c 80 Pa), its height profiles at
+0.1, 0.2, 0.3 and 0.4 s; the fit starts 8° and 30–50 % off. Prints one row per case: the start,
+the fitted value ± the Gauss–Newton std, the error, the error in stds, the steps and the wall time.
+
+    python benchmarks/fit_recovery.py --spacing 0.01 --optimizer gauss-newton
+    python benchmarks/fit_recovery.py --cli      # the wall time of `jaxsand fit` (acceptance b)
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+EXAMPLE = Path(__file__).parent.parent / "examples" / "sand_column_fit_2d.toml"
+TRUE = {"friction_angle": 32.0, "cohesion": 80.0}
+CASES = {  # name: (fitted parameters, start values, the others at their true values)
+    "phi": (("friction_angle",), {"friction_angle": 24.0}),
+    "c": (("cohesion",), {"cohesion": 120.0}),
+    "joint": (("friction_angle", "cohesion"), {"friction_angle": 24.0, "cohesion": 112.0}),
+}
+
+
+def scene_text(spacing: float | None, values: dict) -> str:
+    text = EXAMPLE.read_text()
+    if spacing is not None:
+        text = text.replace("spacing = 0.0043", f"spacing = {spacing:g}")
+    text = text.replace("friction_angle = 30.0", f"friction_angle = {values['friction_angle']:g}")
+    return text.replace("cohesion = 50.0", f"cohesion = {values['cohesion']:g}")
+
+
+def make_target(spacing, folder: Path) -> Path:
+    from jaxsand import driver, load_scene
+
+    folder.mkdir(parents=True, exist_ok=True)
+    toml = folder / "truth.toml"
+    toml.write_text(scene_text(spacing, TRUE).replace("preview = true", "preview = false"))
+    driver.simulate(load_scene(toml), folder / "target", progress=False)
+    return folder / "target"
+
+
+def recover(case, spacing: float, ratio: float, optimizer: str, gradient: str, steps: int, folder):
+    from fitting import parameters as fp
+    from fitting.calibrate import calibrate, make_optimizer
+    from fitting.problem import checked, densities_of, make_problem, profile_grid, residuals
+    from fitting.targets import from_run
+    from jaxsand import load_scene
+
+    names, start = CASES[case]
+    target_dir = make_target(spacing / ratio, folder / f"{case}_{ratio:g}")
+    toml = folder / f"{case}_{ratio:g}" / "fit.toml"
+    toml.write_text(scene_text(spacing, {**TRUE, **start}))
+    scene = load_scene(toml)
+    bins, width = profile_grid(scene)
+    params = fp.lookup(names)
+    problem = make_problem(scene, params, from_run(target_dir, bins, width, densities_of(scene)))
+    problem = checked(problem, [start[n] for n in names])
+    fit = calibrate(lambda v: residuals(problem, v), params, start, max_steps=steps,
+                    optimizer=make_optimizer(optimizer, 0.1, steps, 1.0), gradient=gradient,
+                    n_independent=problem.n_independent, progress=False)  # fmt: skip
+    rows = []
+    for n in names:
+        err = fit.values[n] - TRUE[n]
+        rows.append((case, f"{ratio:g}x", n, start[n], TRUE[n], fit.values[n], fit.std[n], err,
+                     abs(err) / max(fit.std[n], 1e-12), fit.steps, fit.wall_s))  # fmt: skip
+    return rows
+
+
+def secants(spacing: float, folder: Path):
+    """The derivative (reverse mode, ``fitting.gradient_check``) of the joint fit's loss along
+    each parameter at its start against its central secants over ±1° / ±10 % and half that."""
+    import jax.numpy as jnp
+
+    from fitting import parameters as fp
+    from fitting.gradient_check import gradient_check
+    from fitting.problem import densities_of, loss, make_problem, profile_grid
+    from fitting.targets import from_run
+    from jaxsand import load_scene
+
+    target_dir = make_target(spacing, folder / "secant")
+    start = CASES["joint"][1]
+    toml = folder / "secant" / "fit.toml"
+    toml.write_text(scene_text(spacing, {**TRUE, **start}))
+    scene = load_scene(toml)
+    bins, width = profile_grid(scene)
+    params = fp.lookup("friction_angle,cohesion")
+    problem = make_problem(scene, params, from_run(target_dir, bins, width, densities_of(scene)))
+    at = jnp.asarray([start["friction_angle"], start["cohesion"]], jnp.float32)
+    for i, (name, step) in enumerate(
+        [("friction_angle", 1.0), ("cohesion", 0.1 * start["cohesion"])]
+    ):
+        check = gradient_check(lambda t, i=i: loss(problem, at.at[i].set(t)), float(at[i]),
+                               [0.5 * step, step], name=name, show=False)  # fmt: skip
+        print(check.table(name))
+
+
+def cli_time(optimizer: str, steps: int, folder: Path) -> None:
+    """`jaxsand fit` of φ and c jointly on the 1058-particle column from 30 % off."""
+    target_dir = make_target(None, folder / "cli")
+    start = {"friction_angle": TRUE["friction_angle"] * 0.7, "cohesion": TRUE["cohesion"] * 1.3}
+    toml = folder / "cli" / "fit.toml"
+    toml.write_text(scene_text(None, {**TRUE, **start}))
+    jaxsand = str(Path(sys.executable).with_name("jaxsand"))
+    cmd = [jaxsand, "fit", str(toml), "--target", str(target_dir), "--params",
+           "friction_angle,cohesion", "--optimizer", optimizer, "--steps", str(steps), "-q",
+           "-o", str(folder / "cli" / "fit")]  # fmt: skip
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    print(proc.stdout.strip(), proc.stderr.strip()[-2000:])
+    print(f"jaxsand fit ({optimizer}, 1058 particles, from {start}): wall {wall:.0f} s")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--spacing", type=float, default=0.01)
+    ap.add_argument("--optimizer", default="gauss-newton")
+    ap.add_argument("--steps", type=int, default=15)
+    ap.add_argument("--gradient", default="forward")
+    ap.add_argument("--cases", default="phi,c,joint")
+    ap.add_argument("--ratios", default="1,1.5")
+    ap.add_argument("--secants", action="store_true", help="only the secant check")
+    ap.add_argument("--cli", action="store_true", help="only the wall time of `jaxsand fit`")
+    args = ap.parse_args()
+    folder = Path(tempfile.mkdtemp())
+    if args.cli:
+        return cli_time(args.optimizer, args.steps, folder)
+    if args.secants:
+        return secants(args.spacing, folder)
+    print(
+        f"spacing {args.spacing} m, {args.optimizer} on {args.gradient} gradients, at most "
+        f"{args.steps} steps"
+    )
+    print("| case | target | parameter | start | true | fitted | std | error | error/std | "
+          "steps | wall [s] |\n|---|---|---|---|---|---|---|---|---|---|---|")  # fmt: skip
+    for case in args.cases.split(","):
+        for ratio in (float(r) for r in args.ratios.split(",")):
+            for r in recover(
+                case, args.spacing, ratio, args.optimizer, args.gradient, args.steps, folder
+            ):
+                print("| " + " | ".join(f"{v:.4g}" if isinstance(v, float) else str(v)
+                                        for v in r) + " |", flush=True)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
