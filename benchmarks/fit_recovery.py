@@ -75,34 +75,52 @@ def recover(case, spacing: float, ratio: float, optimizer: str, gradient: str, s
 
 
 def secants(spacing: float, folder: Path):
-    """The derivative (reverse mode, ``fitting.gradient_check``) of the joint fit's loss along
-    each parameter at its start against its central secants over ±1° / ±10 % and half that."""
+    """The derivative (reverse mode, ``fitting.gradient_check``) of the fit's loss along each
+    parameter at the start against its central secants over ±1° / ±10 % and half that: φ on a
+    dry column (c = 0), then φ and c on the cohesive one (c = 80 Pa) of the joint case."""
     import jax.numpy as jnp
 
     from fitting import parameters as fp
     from fitting.gradient_check import gradient_check
     from fitting.problem import densities_of, loss, make_problem, profile_grid
     from fitting.targets import from_run
-    from jaxsand import load_scene
+    from jaxsand import driver, load_scene
 
-    target_dir = make_target(spacing, folder / "secant")
     start = CASES["joint"][1]
-    toml = folder / "secant" / "fit.toml"
-    toml.write_text(scene_text(spacing, {**TRUE, **start}))
-    scene = load_scene(toml)
-    bins, width = profile_grid(scene)
-    params = fp.lookup("friction_angle,cohesion")
-    problem = make_problem(scene, params, from_run(target_dir, bins, width, densities_of(scene)))
-    at = jnp.asarray([start["friction_angle"], start["cohesion"]], jnp.float32)
-    for i, (name, step) in enumerate(
-        [("friction_angle", 1.0), ("cohesion", 0.1 * start["cohesion"])]
+    for label, c_true, c_start in (
+        ("dry", 0.0, 0.0),
+        ("cohesive", TRUE["cohesion"], start["cohesion"]),
     ):
-        check = gradient_check(lambda t, i=i: loss(problem, at.at[i].set(t)), float(at[i]),
-                               [0.5 * step, step], name=name, show=False)  # fmt: skip
-        print(check.table(name))
+        true = {**TRUE, "cohesion": c_true}
+        sub = folder / f"secant_{label}"
+        sub.mkdir(parents=True, exist_ok=True)
+        (sub / "truth.toml").write_text(
+            scene_text(spacing, true).replace("preview = true", "preview = false")
+        )
+        driver.simulate(load_scene(sub / "truth.toml"), sub / "target", progress=False)
+        toml = sub / "fit.toml"
+        toml.write_text(
+            scene_text(spacing, {"friction_angle": start["friction_angle"], "cohesion": c_start})
+        )
+        scene = load_scene(toml)
+        bins, width = profile_grid(scene)
+        params = fp.lookup("friction_angle,cohesion")
+        problem = make_problem(
+            scene, params, from_run(sub / "target", bins, width, densities_of(scene))
+        )
+        at = jnp.asarray([start["friction_angle"], c_start], jnp.float32)
+        checks = [("friction_angle", 1.0)] + ([("cohesion", 0.1 * c_start)] if c_start else [])
+        for i, (name, step) in enumerate(checks):
+
+            def along(t, i=i, p=problem, a=at):
+                return loss(p, a.at[i].set(t))
+
+            check = gradient_check(along, float(at[i]), [0.5 * step, step], name=name, show=False)
+            print(f"{label} column, {name}:")
+            print(check.table(name), flush=True)
 
 
-def cli_time(optimizer: str, steps: int, folder: Path) -> None:
+def cli_time(optimizer: str, gradient: str, steps: int, folder: Path) -> None:
     """`jaxsand fit` of φ and c jointly on the 1058-particle column from 30 % off."""
     target_dir = make_target(None, folder / "cli")
     start = {"friction_angle": TRUE["friction_angle"] * 0.7, "cohesion": TRUE["cohesion"] * 1.3}
@@ -110,13 +128,14 @@ def cli_time(optimizer: str, steps: int, folder: Path) -> None:
     toml.write_text(scene_text(None, {**TRUE, **start}))
     jaxsand = str(Path(sys.executable).with_name("jaxsand"))
     cmd = [jaxsand, "fit", str(toml), "--target", str(target_dir), "--params",
-           "friction_angle,cohesion", "--optimizer", optimizer, "--steps", str(steps), "-q",
+           "friction_angle,cohesion", "--optimizer", optimizer, "--gradient", gradient,
+           "--steps", str(steps), "-q",
            "-o", str(folder / "cli" / "fit")]  # fmt: skip
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     print(proc.stdout.strip(), proc.stderr.strip()[-2000:])
-    print(f"jaxsand fit ({optimizer}, 1058 particles, from {start}): wall {wall:.0f} s")
+    print(f"jaxsand fit ({optimizer}, {gradient}, 1058 particles, from {start}): wall {wall:.0f} s")
 
 
 def main():
@@ -132,7 +151,7 @@ def main():
     args = ap.parse_args()
     folder = Path(tempfile.mkdtemp())
     if args.cli:
-        return cli_time(args.optimizer, args.steps, folder)
+        return cli_time(args.optimizer, args.gradient, args.steps, folder)
     if args.secants:
         return secants(args.spacing, folder)
     print(

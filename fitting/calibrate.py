@@ -41,6 +41,8 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
+from jaxsand.core.sweep import SWEEP_AXIS
+
 from .parameters import Parameter
 
 
@@ -143,7 +145,7 @@ def loss_and_gradient(
         def fn(u):
             steps = secant_step * jnp.eye(u.shape[0], dtype=u.dtype)
             points = jnp.concatenate([u[None, :], u + steps, u - steps])
-            rs = jax.vmap(resid_u)(points)
+            rs = jax.vmap(resid_u, axis_name=SWEEP_AXIS)(points)
             r, p = rs[0], u.shape[0]
             jac = ((rs[1 : 1 + p] - rs[1 + p :]) / (2.0 * secant_step)).T
             return jnp.mean(r * r), 2.0 * (jac.T @ r) / r.size, jac, r

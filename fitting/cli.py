@@ -35,6 +35,7 @@ from .plots import plot_loss, plot_profiles, plot_sweep
 from .problem import (
     checked,
     densities_of,
+    loss,
     make_problem,
     profile_grid,
     residuals,
@@ -56,6 +57,14 @@ def _add_commands(sub) -> None:
         default=[],
         metavar="NAME=VALUE",
         help="start value in the scene file's units (default: the scene's)",
+    )
+    fit.add_argument(
+        "--start-grid",
+        action="append",
+        default=[],
+        metavar="NAME=LOW:HIGH:COUNT",
+        help="start from the best point of a coarse vmapped sweep of the loss "
+        "over this grid (parameters not gridded start at their start value)",
     )
     fit.add_argument("-o", "--out", default="fit", help="output folder (default: ./fit)")
     fit.add_argument("--steps", type=int, default=40, help="most optimiser steps (40)")
@@ -95,6 +104,31 @@ def _starts(parameters, scene, given: list[str]) -> dict[str, float]:
     return init
 
 
+def _start_grid(parameters, init: dict[str, float], ranges: list[str]) -> np.ndarray:
+    """The start sets [S, P] of the grid of ``ranges`` (the parameters not gridded at ``init``);
+    a range over a parameter not fitted, or outside a transform's domain, is a ValueError."""
+    axes = dict(parse_range(r) for r in ranges)
+    names = [p.name for p in parameters]
+    unknown = [n for n in axes if n not in names]
+    if unknown:
+        raise ValueError(f"--start-grid over {unknown}, which are not among --params {names}")
+    sets = grid({n: axes.get(n, [init[n]]) for n in names})
+    for p in parameters:
+        for v in sets[p.name]:
+            p.transform.check(p.name, float(v))
+    return np.stack([sets[n] for n in names], axis=1)
+
+
+def _best_start(problem, starts: np.ndarray, quiet: bool) -> dict[str, float]:
+    """The row of ``starts`` [S, P] with the lowest loss, from one vmapped sweep of the loss."""
+    losses = sweep(lambda v: loss(problem, v), starts)
+    best = int(np.nanargmin(losses))
+    start = dict(zip([p.name for p in problem.parameters], starts[best].tolist(), strict=True))
+    if not quiet:
+        print(f"start grid: {len(starts)} sets, best {start} (loss {losses[best]:.3g})")
+    return start
+
+
 def _target(path: str, scene):
     bins, width = profile_grid(scene)
     p = Path(path)
@@ -114,7 +148,10 @@ def fit(args: argparse.Namespace) -> int:
         problem = make_problem(scene, parameters, _target(args.target, scene))
         for p in parameters:
             p.transform.check(p.name, init[p.name])
+        starts = _start_grid(parameters, init, args.start_grid) if args.start_grid else None
         problem = checked(problem, [init[p.name] for p in parameters])
+        if starts is not None:
+            init = _best_start(problem, starts, quiet=args.quiet)
     except (SceneError, ValueError, SimulationError) as e:
         return _fail(str(e))
     out = Path(args.out)

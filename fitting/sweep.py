@@ -1,6 +1,10 @@
 """``sweep``: a function of the parameters evaluated over a batch of parameter sets, as one vmapped
 jit, sharded across the jax devices when there are several, in chunks that bound the memory.
 
+The vmapped axis is named ``jaxsand.core.sweep.SWEEP_AXIS``: the runs of a batch then share
+the decision to rebuild their neighbor lists (``shared_over_sweep``), which keeps the rebuild a
+branch instead of running it at every step of every run.
+
 Sharding is JAX's own SPMD: the batch axis of the values is laid over a one-axis device mesh
 (``jax.sharding.NamedSharding``), and the jitted vmap runs each device's share of the batch
 there. On a CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set before jax is
@@ -17,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from jaxsand.core.sweep import SWEEP_AXIS
 
 
 def grid(axes: dict[str, Sequence[float]]) -> dict[str, np.ndarray]:
@@ -67,7 +73,7 @@ def sweep(
     chunk = n_dev * math.ceil(chunk / n_dev)
     mesh = Mesh(np.array(devices), ("batch",))
     sharding = NamedSharding(mesh, PartitionSpec("batch"))
-    batched = jax.jit(jax.vmap(fn), in_shardings=sharding)
+    batched = jax.jit(jax.vmap(fn, axis_name=SWEEP_AXIS), in_shardings=sharding)
     out = []
     for start in range(0, b, chunk):
         rows = values[start : start + chunk]

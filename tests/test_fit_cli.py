@@ -78,15 +78,15 @@ def files(tmp_path_factory):
 
 
 def test_fit_writes_result_loss_and_profile_plots(files, tmp_path):
-    """A fit of φ to the run at 34° from 30° (4 Adam steps) writes result.json keyed by the name
+    """A fit of φ to the run at 34° from 30° (3 Adam steps) writes result.json keyed by the name
     given, in degrees, with a finite std and one loss per step, that moved φ towards 34°."""
     out = tmp_path / "fit"
-    args = ["--params", "friction_angle", "--steps", "4", "-q", "-o", str(out)]
+    args = ["--params", "friction_angle", "--steps", "3", "-q", "-o", str(out)]
     status = cli.main(["fit", str(files["scene"]), "--target", str(files["target"]), *args])
     assert status == 0
     result = json.loads((out / "result.json").read_text())
     assert set(result["params"]) == set(result["std"]) == {"friction_angle"}
-    assert len(result["loss"]) == result["steps"] == 4
+    assert len(result["loss"]) == result["steps"] == 3
     assert result["init"]["friction_angle"] == pytest.approx(30.0, abs=1e-4)
     assert 30.5 < result["params"]["friction_angle"] < 38.0
     assert np.isfinite(result["std"]["friction_angle"])
@@ -127,6 +127,10 @@ BAD = [
     (["fit", "{scene}", "--target", "{wide}", "--params", "cohesion"], "outside the scene"),
     (["fit", "{three}", "--target", "{csv}", "--params", "cohesion"], "2D scene"),
     (["fit", "{missing}", "--target", "{csv}", "--params", "cohesion"], "cannot read scene"),
+    (["fit", "{scene}", "--target", "{target}", "--params", "cohesion", "--start-grid",
+      "friction_angle=20:30:2"], "not among --params"),
+    (["fit", "{scene}", "--target", "{target}", "--params", "cohesion", "--start-grid",
+      "cohesion=0:30:2"], "log scale"),
     (["sweep", "{scene}", "--grid", "cohesion=0:500"], "NAME=LOW:HIGH:COUNT"),
     (["sweep", "{scene}", "--grid", "cohesion=500:0:3"], "HIGH > LOW"),
     (["sweep", "{scene}", "--grid", "porosity=0:1:3"], "unknown parameter"),

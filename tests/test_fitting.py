@@ -163,3 +163,23 @@ def test_sweep_sharded_over_four_host_devices_equals_unsharded():
     proc = subprocess.run([sys.executable, "-c", SHARDED.format(tests=tests)],
                           capture_output=True, text=True, timeout=600)  # fmt: skip
     assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-3000:]
+
+
+def test_secant_gradient_is_the_derivative_of_the_step_averaged_loss():
+    """For residuals linear in u the secant Jacobian is exact; for r = sin(k u) it is the
+    derivative averaged over ±δ, sin(kδ)/(kδ) times the exact one, so it ignores wiggles
+    shorter than the step."""
+    params = fp.lookup("cohesion")  # u = log(c / 100)
+    from fitting.calibrate import SECANT_STEP, loss_and_gradient
+
+    def wiggly(v):
+        u = jnp.log(v[0] / 100.0)
+        return jnp.stack([u - 0.3, 0.01 * jnp.sin(200.0 * u)])
+
+    u0 = jnp.asarray([0.1], jnp.float32)
+    _, _, jac_f, _ = loss_and_gradient(wiggly, params, "forward")(u0)
+    _, _, jac_s, _ = loss_and_gradient(wiggly, params, "secant")(u0)
+    assert float(jac_s[0, 0]) == pytest.approx(1.0, rel=1e-3)  # the linear part: exact
+    kd = 200.0 * SECANT_STEP
+    assert float(jac_s[1, 0]) == pytest.approx(float(jac_f[1, 0]) * np.sin(kd) / kd, abs=2e-3)
+    assert abs(float(jac_f[1, 0])) > 10 * abs(float(jac_s[1, 0]))

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 from ..core.context import Context, stage
 from ..core.params import Config, Params
 from ..core.state import SAND, WATER, State
+from ..core.sweep import shared_over_sweep
 from .water import pair_acceleration
 
 
@@ -38,7 +39,7 @@ def stage_fn(ctx: Context):
     s = ctx.state
     sand = s.kind == SAND
     force = jax.lax.cond(
-        jnp.any(s.kind == WATER) & jnp.any(sand),
+        shared_over_sweep(jnp.any(s.kind == WATER) & jnp.any(sand)),
         lambda: water_force_on_sand(s, ctx.nbrs.nbr, s.rho, ctx.p, ctx.params, ctx.cfg),
         lambda: jnp.zeros_like(s.x),
     )

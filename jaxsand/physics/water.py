@@ -23,6 +23,7 @@ from ..core.errors import needed
 from ..core.formula import F, formula, maximum, minimum
 from ..core.params import Config, Params
 from ..core.state import SAND, WATER, State
+from ..core.sweep import shared_over_sweep
 from ..sph.kernels import ETA2
 from ..sph.pairs import neighbor_sum, pair_pass
 
@@ -310,7 +311,7 @@ def forces_stage(ctx: Context):
     s = ctx.state
     water = s.kind == WATER
     acc = jax.lax.cond(
-        jnp.any(water),
+        shared_over_sweep(jnp.any(water)),
         lambda: water_acceleration(s, ctx.nbrs.nbr, ctx.images, s.rho, ctx.p, ctx.params, ctx.cfg),
         lambda: jnp.zeros_like(s.x),
     )

@@ -23,6 +23,7 @@ from ..core.diagnostics import MAX, OR, SUM, new_flag, set_if
 from ..core.errors import needed
 from ..core.params import Config
 from ..core.state import State
+from ..core.sweep import shared_over_sweep
 
 _BLOCK = 2048  # particles per block of the candidate test (bounds the memory of a rebuild)
 
@@ -177,8 +178,9 @@ CELL_OVERFLOW = new_flag(
 
 
 def refresh(state: State, nbrs: NeighborList, cfg: Config, force: bool = False):
-    """Rebuild the list when a particle left half the skin (or when forced); returns
-    (NeighborList, NeighborReport)."""
+    """Rebuild the list when a particle left half the skin (or when forced; in a vmapped batch of
+    runs, when a particle of any run did: ``shared_over_sweep``); returns (NeighborList,
+    NeighborReport)."""
 
     def rebuild(_):
         b = build(state.x, state.alive, cfg)
@@ -191,7 +193,7 @@ def refresh(state: State, nbrs: NeighborList, cfg: Config, force: bool = False):
         moved = jnp.bool_(True)
         nbrs, need_k, need_m = rebuild(None)
     else:
-        moved = moved_past_skin(state.x, nbrs.x_ref, state.alive, cfg)
+        moved = shared_over_sweep(moved_past_skin(state.x, nbrs.x_ref, state.alive, cfg))
         nbrs, need_k, need_m = jax.lax.cond(moved, rebuild, keep, None)
     flags = set_if(need_k > cfg.neighbors.capacity, NEIGHBOR_OVERFLOW) | set_if(
         need_m > cfg.neighbors.cell_capacity, CELL_OVERFLOW

@@ -30,6 +30,7 @@ from ...core.diagnostics import LAST, MAX, OR, new_flag, set_if
 from ...core.formula import formula
 from ...core.params import Config, Params
 from ...core.state import SAND, State
+from ...core.sweep import shared_over_sweep
 from ...sph.kernels import w as kernel_w
 from ...sph.operators import corrected_gradient, symmetric_divergence
 from ...sph.pairs import geometric_sum
@@ -253,7 +254,7 @@ def plastic_stage(ctx: Context):
     s = ctx.state
     sand = s.kind == SAND
     forces, report = jax.lax.cond(
-        jnp.any(sand),
+        shared_over_sweep(jnp.any(sand)),
         lambda: elastoplastic.elastoplastic_forces(
             s, ctx.nbrs.nbr, ctx.images, ctx.acc, ctx.params, ctx.cfg
         ),
@@ -279,7 +280,7 @@ def stage_fn(ctx: Context):
     if cfg.sand.model == "elastoplastic":
         return plastic_stage(ctx)
     forces, report = jax.lax.cond(
-        jnp.any(sand),
+        shared_over_sweep(jnp.any(sand)),
         lambda: sand_forces(s, ctx.nbrs.nbr, ctx.images, s.rho, ctx.acc, ctx.params, cfg),
         lambda: no_sand(s),
     )
