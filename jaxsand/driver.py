@@ -91,6 +91,9 @@ def _diagnostics(diag: Diagnostics, scene: Scene, cfg, max_clusters: int) -> dic
                                     n_rigid, n_clusters, cluster_rounds the most
                                     label-propagation rounds of a step, and max_n_clusters the
                                     most rigid clusters at the end of any frame)
+    max_collider_depth              the deepest a particle got inside the contact distance of a
+                                    collider before the contact put it back [m]; None without
+                                    colliders
     """
     d = jax.device_get(diag)
     nb, dens, sd, health = d["neighbors"], d["densities"], d["sand"], d["boundaries"]
@@ -110,6 +113,7 @@ def _diagnostics(diag: Diagnostics, scene: Scene, cfg, max_clusters: int) -> dic
         "rebuilds": int(nb.rebuilds),
         "kinetic_energy": float(health.kinetic_energy),
         "sand": sand if has_sand else None,
+        "max_collider_depth": float(d["colliders"].max_depth) if "colliders" in d else None,
     }
 
 

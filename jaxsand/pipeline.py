@@ -3,7 +3,8 @@
 Each stage is a function ``stage(ctx) -> (ctx, report or None)`` in the module of its physics
 (``jaxsand.core.context``); its report is filed under the stage's name in the step's diagnostics.
 The forces on sand (water's reaction, gravity, damping) are summed before the sand stage, because
-its yield test weighs every force a particle feels; the integrate stage alone moves particles.
+its yield test weighs every force a particle feels; the integrate stage moves particles, and
+the colliders and boundaries stages only put back those that went into a solid.
 Stages of later sections (porous flow after the neighbors, adaptive sampling after integration)
 slot into ``STAGES``.
 """
@@ -11,6 +12,7 @@ slot into ``STAGES``.
 from __future__ import annotations
 
 from .backends import resolve
+from .boundary.colliders import colliders_stage
 from .boundary.walls import boundaries_stage
 from .core.context import Context
 from .core.diagnostics import Diagnostics
@@ -28,6 +30,7 @@ STAGES = (
     motion.body_forces_stage,  # gravity, damping
     sand.stage_fn,  # frictional stress, yield, rigid clusters (eqs. 8-12, 19-20)
     motion.integrate_stage,  # symplectic Euler; rigid-body motion of the clusters (eqs. 12-18)
+    colliders_stage,  # out of the static colliders (chapter 4), Coulomb friction of sand on them
     boundaries_stage,  # back inside the box; health
 )
 

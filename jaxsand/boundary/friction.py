@@ -1,4 +1,5 @@
-"""Coulomb friction of sand against the box faces (Zhu & Bridson 2005's boundary friction)."""
+"""Coulomb friction of sand against the box faces and the colliders (Zhu & Bridson 2005's boundary
+friction)."""
 
 from __future__ import annotations
 
@@ -19,9 +20,8 @@ def floor_friction(x, v, wall_acc, dt, friction, cfg: Config) -> jnp.ndarray:
         j_n = Δt · max(a_wall·n, 0) + max(−v·n, 0) · [x + Δt v crosses the face],
     the push of the wall images' pressure (``boundary.image_pressure_acceleration``) plus the
     approach velocity the wall will remove from a particle that would cross it. The tangential
-    velocity v_t = v − (v·n) n is reduced by min(|v_t|, μ j_n) along −v_t/|v_t| (μ = ``friction``,
-    traced, e.g. tan φ): kinetic friction μ N while sliding, and static friction that stops but
-    never reverses the motion, so sand at rest on a floor stays at rest. Faces are applied one
+    velocity v_t = v − (v·n) n then loses ``coulomb_friction`` (μ = ``friction``, traced, e.g.
+    tan φ), so sand at rest on a floor stays at rest. Faces are applied one
     after another (edges, corners).
     x, v (the velocity after all other accelerations), wall_acc [C, d] -> Δv [C, d].
     """
@@ -37,9 +37,16 @@ def floor_friction(x, v, wall_acc, dt, friction, cfg: Config) -> jnp.ndarray:
             jn = dt * jnp.maximum(sign * wall_acc[:, a], 0.0)
             jn = jn + jnp.where(crossing, jnp.maximum(-vn, 0.0), 0.0)
             jn = jnp.where(dist < reach, jn, 0.0)
-            vt = out.at[:, a].set(0.0)
-            speed, moving = safe_norm(jnp.sum(vt * vt, axis=-1))
-            cut = jnp.minimum(speed, friction * jn)
-            factor = jnp.where(moving, cut / jnp.where(moving, speed, 1.0), 0.0)
-            out = out - factor[:, None] * vt
+            out = out + coulomb_friction(out.at[:, a].set(0.0), jn, friction)
     return out - v
+
+
+def coulomb_friction(vt, jn, friction) -> jnp.ndarray:
+    """Coulomb's law of friction over one step (Zhu & Bridson 2005, boundary friction): the
+    tangential velocity vt [C, d] loses min(|v_t|, μ j_n) along −v_t/|v_t|, j_n [C] ≥ 0 the normal
+    impulse per unit mass of the step and μ = ``friction`` (traced, e.g. tan φ). Kinetic friction
+    μ N while sliding; static friction that stops but never reverses the motion. -> Δv [C, d]."""
+    speed, moving = safe_norm(jnp.sum(vt * vt, axis=-1))
+    cut = jnp.minimum(speed, friction * jn)
+    factor = jnp.where(moving, cut / jnp.where(moving, speed, 1.0), 0.0)
+    return -factor[:, None] * vt

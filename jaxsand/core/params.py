@@ -9,9 +9,11 @@ Config holds sizes, switches and the time step: changing it recompiles.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 
 class WaterParams(NamedTuple):
@@ -195,6 +197,43 @@ class SandConfig:
         return dataclasses.replace(self, **changes)
 
 
+@dataclasses.dataclass(frozen=True, eq=False, repr=False)
+class ColliderField:
+    """The signed distance of the static colliders, sampled on a regular grid at the edge
+    (``jaxsand.scene.colliders``) and read in the step by interpolation
+    (``jaxsand.boundary.colliders``).
+
+    origin   [d] the first grid node [m]
+    cell     the node spacing [m]
+    phi      [n_1, ..., n_d] float32: signed distance to the nearest collider surface, < 0 inside
+             a collider, clamped a few spacings from it [m]
+    normal   [n_1, ..., n_d, d] float32: the unit gradient of phi (central differences)
+    contact  δ [m]: the collider holds particles at phi >= δ
+    Hashes and compares by a digest of its arrays, as a static part of Config.
+    """
+
+    origin: tuple[float, ...]
+    cell: float
+    phi: np.ndarray
+    normal: np.ndarray
+    contact: float
+
+    def __post_init__(self):
+        h = hashlib.sha256(repr((self.origin, self.cell, self.contact)).encode())
+        h.update(np.ascontiguousarray(self.phi, np.float32).tobytes())
+        h.update(np.ascontiguousarray(self.normal, np.float32).tobytes())
+        object.__setattr__(self, "digest", h.hexdigest()[:16])
+
+    def __hash__(self):
+        return hash(self.digest)
+
+    def __eq__(self, other):
+        return isinstance(other, ColliderField) and self.digest == other.digest
+
+    def __repr__(self):
+        return f"ColliderField(shape={self.phi.shape}, cell={self.cell:g}, digest={self.digest})"
+
+
 @dataclasses.dataclass(frozen=True)
 class Config:
     """Static description of a simulation: sizes, box, time step, switches.
@@ -216,6 +255,7 @@ class Config:
                      (one [C, K] gather)
     neighbors        NeighborConfig
     sand             SandConfig
+    colliders        ColliderField of the static colliders, or None (no colliders stage)
     """
 
     dim: int
@@ -231,6 +271,7 @@ class Config:
     pair_sum: str = "scan"
     neighbors: NeighborConfig = NeighborConfig()
     sand: SandConfig = SandConfig()
+    colliders: ColliderField | None = None
 
     def __post_init__(self):
         if self.dim not in (2, 3):

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..backends import resolve
+from ..boundary.colliders import collider_distance
 from ..boundary.images import face_sets
 from ..core.params import (
     BACKENDS,
@@ -37,6 +38,7 @@ from ..core.state import SAND, State, empty_state
 from ..physics.sand.elastoplastic import wave_speed, youngs_modulus_for
 from ..sph.timestep import stable_dt
 from .bodies import lattice_density, mesh_infos, parse_bodies, sample
+from .colliders import ColliderInfo, parse_colliders
 from .mesh import MeshInfo
 from .table import SceneError, Table, check_box
 
@@ -92,6 +94,7 @@ class Scene(NamedTuple):
                      "checkpoint_every": frames between checkpoints}
     name             scene name (default output folder ./out/<name>)
     meshes           a MeshInfo per mesh body (file, faces, watertight, holes, hole-filled volume)
+    colliders        a ColliderInfo per [[collider]] (label, shape, MeshInfo of a mesh)
     """
 
     cfg: Config
@@ -104,6 +107,7 @@ class Scene(NamedTuple):
     output: dict
     name: str
     meshes: tuple[MeshInfo, ...] = ()
+    colliders: tuple[ColliderInfo, ...] = ()
 
 
 def load_scene(source: str | Path | dict) -> Scene:
@@ -188,7 +192,8 @@ def _build(data: dict, default_name: str, base: Path | None = None) -> Scene:
     }
 
     bodies = parse_bodies(data.get("body"), dim, lower, upper, base)
-    x, v, kind = sample(bodies, lower, upper, spacing)
+    field, colliders = parse_colliders(data.get("collider"), dim, lower, upper, spacing, base)
+    x, v, kind = sample(bodies, lower, upper, spacing, _clear_of(field, spacing))
     n = x.shape[0]
     capacity = dom.integer("capacity", None, positive=True)
     if capacity is None:
@@ -235,6 +240,7 @@ def _build(data: dict, default_name: str, base: Path | None = None) -> Scene:
         pair_sum=pair_sum,
         neighbors=NeighborConfig(skin=skin),
         sand=SandConfig(enabled=bool(np.any(kind == SAND)), model=model, smooth_yield=smooth_yield),
+        colliders=field,
     )
     cfg = resolve(_search_sizes(cfg, neighbor_capacity, cell_capacity))
     cfg = cfg.replace(neighbors={"wall_capacity": wall_capacity or _wall_rows(cfg, x)})
@@ -260,14 +266,28 @@ def _build(data: dict, default_name: str, base: Path | None = None) -> Scene:
         output,
         name,
         mesh_infos(bodies),
+        colliders,
     )
+
+
+def _clear_of(field, spacing: float):
+    """The test of ``bodies.sample`` that keeps the lattice points at least the contact distance
+    from every collider (None without colliders)."""
+    if field is None:
+        return None
+
+    def clear(p: np.ndarray) -> np.ndarray:
+        phi, _ = collider_distance(field, jnp.asarray(p, jnp.float32))
+        return np.asarray(phi) >= field.contact - 1e-3 * spacing
+
+    return clear
 
 
 def _check_top_level(data: dict, default_name: str) -> str:
     """Reject unknown sections, require [domain] and [time]; return the scene name."""
-    allowed = [f"[{s}]" for s in _SECTIONS] + ["[[body]]", "name"]
+    allowed = [f"[{s}]" for s in _SECTIONS] + ["[[body]]", "[[collider]]", "name"]
     for key in data:
-        if key not in _SECTIONS and key not in ("body", "name"):
+        if key not in _SECTIONS and key not in ("body", "collider", "name"):
             raise SceneError(f"unknown section {key!r}; allowed: {', '.join(allowed)}")
     name = data.get("name", default_name)
     if not isinstance(name, str) or not name or any(c in name for c in "/\\"):

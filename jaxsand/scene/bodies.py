@@ -79,7 +79,7 @@ def parse_bodies(
         if shape == "mesh":
             if dim != 3:
                 raise SceneError(f"{table.label} needs a 3D domain ([domain] dim = 3), got {dim}")
-            mesh = _mesh(table, base)
+            mesh = place_mesh(table, base)
             geometry = {"mesh": mesh}
             lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
         elif shape == "box":
@@ -108,8 +108,9 @@ def parse_bodies(
     return bodies
 
 
-def _mesh(table: Table, base: Path | None) -> meshes.Mesh:
-    """The placed mesh of a mesh body's table; its label gains the file name."""
+def place_mesh(table: Table, base: Path | None) -> meshes.Mesh:
+    """The placed mesh of a mesh body's or collider's table (file, scale, rotate, translate);
+    its label gains the file name."""
     name = table.raw("file", REQUIRED)
     if not isinstance(name, str) or not name:
         raise table.fail("file", f"must be the path of a mesh file, got {name!r}")
@@ -150,11 +151,12 @@ def _contains(body: Body, p: np.ndarray, tol: float) -> np.ndarray:
     return (radial <= g["radius"] + tol) & (z >= -tol) & (z <= g["height"] + tol)
 
 
-def sample(bodies: list[Body], lower: np.ndarray, upper: np.ndarray, spacing: float):
+def sample(bodies: list[Body], lower: np.ndarray, upper: np.ndarray, spacing: float, clear=None):
     """Particles of the bodies on the global lattice of cell centres; first body wins.
 
     Returns x [n, d], v [n, d], kind [n]. Only the lattice points inside each body's bounding
-    box are visited.
+    box are visited. ``clear(p [P, d]) -> [P] bool``, if given, keeps only the points it passes
+    (those clear of the colliders).
     """
     dim = lower.shape[0]
     n_axis = np.floor((upper - lower) / spacing + 1e-6).astype(np.int64)
@@ -168,13 +170,15 @@ def sample(bodies: list[Body], lower: np.ndarray, upper: np.ndarray, spacing: fl
         idx = np.stack(np.meshgrid(*ranges, indexing="ij"), axis=-1).reshape(-1, dim)
         p = lower + (idx + 0.5) * spacing
         inside = _contains(body, p, tol)
+        if clear is not None:
+            inside &= clear(p)
         flat = np.ravel_multi_index(tuple(idx[inside].T), tuple(n_axis))
         fresh = ~taken[flat]
         flat = flat[fresh]
         if flat.size == 0:
             raise SceneError(
-                f"{body.label} holds no particles: it is smaller than the spacing ({spacing:g} m) "
-                "or covered by bodies listed before it"
+                f"{body.label} holds no particles: it is smaller than the spacing ({spacing:g} m), "
+                "covered by bodies listed before it, or inside a [[collider]]"
             )
         taken[flat] = True
         xs.append(p[inside][fresh])
