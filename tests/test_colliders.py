@@ -300,3 +300,47 @@ def test_bad_colliders_are_clear_errors(slab, collider, dim, message):
         scene = scene_3d(collider)
     with pytest.raises(SceneError, match=message):
         load_scene(scene)
+
+
+def test_one_contact_is_coulomb_friction_and_differentiable():
+    """One colliders stage on two particles 0.1 spacing inside the contact layer of a flat box
+    collider (top face y = 0.1), moving into it at |v_n| = 0.2 m/s and along it at 0.3 m/s: both
+    lose v_n and are put back on the contact distance; sand loses μ |v_n| of its tangential
+    speed (μ = tan φ), water none; d v_t / d φ = −|v_n| / cos² φ."""
+    from jaxsand.boundary.colliders import colliders_stage
+    from jaxsand.core.context import Context
+    from jaxsand.core.params import Config, make_params, with_leaf
+    from jaxsand.core.state import empty_state
+
+    field, _ = parse_colliders(
+        [{"shape": "box", "lower": [0.0, 0.0], "upper": [1.0, 0.1]}],
+        2,
+        np.zeros(2),
+        np.ones(2),
+        DX,
+        None,
+    )
+    cfg = Config(2, 2, DX, 3 * DX, 1e-4, (0.0, 0.0), (1.0, 1.0), colliders=field)
+    y0 = 0.1 + CONTACT - 0.1 * DX
+    state = empty_state(2, 2)._replace(
+        x=jnp.array([[0.3, y0], [0.6, y0]], jnp.float32),
+        v=jnp.array([[0.3, -0.2], [0.3, -0.2]], jnp.float32),
+        kind=jnp.array([2, 1], jnp.int32),
+        mass=jnp.ones(2, jnp.float32),
+    )
+    phi = math.radians(PHI)
+
+    def after(friction_angle):
+        params = with_leaf(make_params(), "sand.friction_angle", friction_angle)
+        ctx, report = colliders_stage(Context(state=state, nbrs=None, params=params, cfg=cfg))
+        return ctx.state, report
+
+    out, report = after(phi)
+    x, v = np.asarray(out.x), np.asarray(out.v)
+    assert np.allclose(x[:, 1], 0.1 + CONTACT, atol=1e-6) and np.allclose(v[:, 1], 0.0, atol=1e-6)
+    assert v[0, 0] == pytest.approx(0.3 - math.tan(phi) * 0.2, rel=1e-5)  # sand: Coulomb
+    assert v[1, 0] == pytest.approx(0.3, rel=1e-6)  # water: free slip
+    assert x[0, 0] == pytest.approx(0.3 - 1e-4 * math.tan(phi) * 0.2, abs=1e-7)
+    assert float(report.max_depth) == pytest.approx(0.1 * DX, rel=1e-3)
+    slope = jax.grad(lambda a: after(a)[0].v[0, 0])(jnp.float32(phi))
+    assert float(slope) == pytest.approx(-0.2 / math.cos(phi) ** 2, rel=1e-4)

@@ -75,6 +75,21 @@ def test_bunny_volume_matches_hole_filled_volume():
     assert len(_particles(s)) * spacing**3 == pytest.approx(reference, rel=0.05)
 
 
+def test_duck_volume_matches_hole_filled_volume():
+    """The open glTF duck shipped with the package, scaled to 0.165 m and turned z up, at 20
+    particles across: the winding-number sample against its hole-filled volume."""
+    duck_file = Path(__file__).parents[1] / "jaxsand" / "meshes" / "Duck.glb"
+    duck = trimesh.load(duck_file, force="mesh")
+    assert not duck.is_watertight
+    scale = 0.1
+    spacing = scale * float(np.max(duck.extents)) / 20
+    reference, _ = closed_volume(np.asarray(duck.vertices), np.asarray(duck.faces))
+    placement = {"scale": scale, "rotate": [90, 0, 0], "translate": [0.1, 0.1, 0.0]}
+    s = load_scene(_scene({"file": str(duck_file), **placement}, spacing, upper=(0.2, 0.2, 0.2)))
+    assert s.meshes[0].volume == pytest.approx(reference * scale**3, rel=1e-3)
+    assert len(_particles(s)) * spacing**3 == pytest.approx(reference * scale**3, rel=0.05)
+
+
 def test_rotation_order():
     np.testing.assert_allclose(rotation([90, 0, 0]) @ [0, 1, 0], [0, 0, 1], atol=1e-12)
     # x first (y -> z), then y (z -> x)

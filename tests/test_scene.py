@@ -353,11 +353,24 @@ def test_lattice_density_is_the_kernel_sum():
 
 def test_embedded_default_scene_loads():
     s = load_scene(DEFAULT_SCENE)
-    assert s.cfg.dim == 3 and s.name == "dam_break_3d"
+    assert s.cfg.dim == 3 and s.name == "sand_castle_wave"
+    kind = np.asarray(s.state.kind)
+    assert np.sum(kind == 1) > 0 and np.sum(kind == 2) > 0  # the wave and the castle
 
 
 @pytest.mark.parametrize(
-    "name", ["dam_break_2d", "dam_break_3d", "hydrostatic_tank_2d", "sand_bunny"]
+    "name",
+    [
+        "dam_break_2d",
+        "dam_break_3d",
+        "hydrostatic_tank_2d",
+        "sand_bunny",
+        "sand_duck_water",
+        "sand_castle_3d",
+        "dam_break_sand_bed_2d",
+        "sand_on_ramp_2d",
+        "sand_column_collapse_2d",
+    ],
 )
 def test_examples_load(name):
     s = load_scene(Path(__file__).parents[1] / "examples" / f"{name}.toml")
