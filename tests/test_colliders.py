@@ -344,3 +344,34 @@ def test_one_contact_is_coulomb_friction_and_differentiable():
     assert float(report.max_depth) == pytest.approx(0.1 * DX, rel=1e-3)
     slope = jax.grad(lambda a: after(a)[0].v[0, 0])(jnp.float32(phi))
     assert float(slope) == pytest.approx(-0.2 / math.cos(phi) ** 2, rel=1e-4)
+
+
+def test_open_mesh_collider_has_the_inside_of_the_mesh_body():
+    """The open Stanford bunny (5 holes) as a collider: the sign of its field agrees with the
+    winding-number inside test that samples mesh bodies, at random points farther than a grid
+    cell from its surface (the field's sign is computed once per region away from it)."""
+    from pathlib import Path
+
+    from jaxsand.scene.colliders import CELL
+    from jaxsand.scene.mesh import contains
+
+    file = Path(__file__).parent / "data" / "bunny.ply"
+    placement = {"rotate": [90.0, 0.0, 0.0], "translate": [0.1, 0.1, -0.03]}
+    lower, upper = np.zeros(3), np.full(3, 0.2)
+    field, infos = parse_colliders(
+        [{"shape": "mesh", "file": str(file), **placement}], 3, lower, upper, DX, None
+    )
+    assert infos[0].mesh.holes == 5 and not infos[0].mesh.watertight
+    rng = np.random.default_rng(1)
+    p = rng.uniform(0.02, 0.18, (3000, 3))
+    phi = np.asarray(collider_distance(field, jnp.asarray(p, jnp.float32))[0])
+    from jaxsand.scene.bodies import place_mesh
+    from jaxsand.scene.table import Table
+
+    mesh = place_mesh(
+        Table("bunny", {"file": str(file), **placement}, ("file", "rotate", "translate")), None
+    )
+    clear = np.abs(phi) > CELL * DX
+    inside = contains(mesh, p[clear])
+    assert 200 < inside.sum() < clear.sum() - 200  # points on both sides
+    assert np.array_equal(phi[clear] < 0, inside)

@@ -20,9 +20,10 @@ A collider is a "mesh" (file, scale, rotate, translate, placed as a mesh body is
   voxelisation, not off by up to half a voxel;
 - the sign, inside where the generalised winding number exceeds 1/2 (``mesh.winding_number``, the
   test mesh bodies use, so open meshes such as the bunny work), is computed at the nodes within
-  BAND cells of the surface and at one node of each connected region of the others: the surface
-  cannot pass between two neighbouring nodes both farther than a cell from it, so each region is
-  all inside or all outside (scipy.ndimage.label).
+  BAND cells of the surface and on a grid COARSE times coarser; another node takes the value of
+  its coarse block where the block's corners agree, and gets its own where they do not (a
+  surface or a hole between them). Regions of the grid cut off by the surface cannot be used
+  instead: through the holes of an open mesh the inside and the outside are one region.
 
 2D scenes: a mesh collider is the cross-section of the placed mesh by the plane z = 0, so a 2D
 obstacle is modelled as a prism along z (or any solid whose section is the outline wanted): the
@@ -32,6 +33,7 @@ distance is the in-plane distance to the section's segments, the sign the windin
 
 from __future__ import annotations
 
+import itertools
 import math
 from pathlib import Path
 from typing import NamedTuple
@@ -49,6 +51,7 @@ CONTACT = 0.5  # δ [spacings]: particles keep this distance from a collider, as
 PAD = 3.0  # grid margin beyond the colliders [spacings], > CONTACT + a cell
 SAMPLE = 0.5  # longest edge of the subdivided mesh whose vertices sample its surface [cells]
 BAND = 1.5  # nodes nearer than this to a surface [cells] get their own winding number
+COARSE = 4  # the other nodes take it from a grid this many times coarser where that agrees
 MAX_NODES = 1 << 23  # grid nodes (8.4 M: 34 MB of distance, 100 MB of normals in 3D)
 
 
@@ -200,20 +203,29 @@ def _distance(kind, geometry, nodes: np.ndarray, counts: tuple, cell: float, rea
 
 
 def _inside(mesh, points: np.ndarray, unsigned: np.ndarray, counts: tuple, cell: float):
-    """[N] bool: which grid nodes lie inside the mesh (winding number > 1/2), computed at the
-    nodes near its surface and at one node per connected region of the rest (module
-    docstring)."""
-    from scipy import ndimage
-
+    """[N] bool: which grid nodes lie inside the mesh (winding number > 1/2): computed at the
+    nodes near its surface, on a grid COARSE times coarser, and at the other nodes whose block
+    of that grid has corners on both sides (module docstring)."""
     band = unsigned < BAND * cell
     inside = np.zeros(points.shape[0], dtype=bool)
     inside[band] = meshes.contains(mesh, points[band])
-    labels, regions = ndimage.label(~band.reshape(counts))
-    labels = labels.ravel()
-    if regions:
-        _, first = np.unique(labels, return_index=True)
-        first = first[1:] if labels[first[0]] == 0 else first  # label 0 is the band
-        region_inside = np.concatenate([[False], meshes.contains(mesh, points[first])])
-        far = ~band
-        inside[far] = region_inside[labels[far]]
+    axes = [np.unique(np.r_[np.arange(0, c, COARSE), c - 1]) for c in counts]
+    nodes = np.arange(points.shape[0]).reshape(counts)
+    coarse = meshes.contains(mesh, points[nodes[np.ix_(*axes)].ravel()])
+    coarse = coarse.reshape(tuple(len(a) for a in axes))
+    block = [
+        np.clip(np.searchsorted(a, np.arange(c), "right") - 1, 0, max(len(a) - 2, 0))
+        for a, c in zip(axes, counts, strict=True)
+    ]
+    every, some = np.ones(counts, bool), np.zeros(counts, bool)
+    for corner in itertools.product((0, 1), repeat=len(counts)):
+        index = [np.minimum(b + k, len(a) - 1) for b, k, a in zip(block, corner, axes, strict=True)]
+        value = coarse[np.ix_(*index)]
+        every &= value
+        some |= value
+    every, some = every.ravel(), some.ravel()
+    far = ~band
+    inside[far & every] = True
+    mixed = far & some & ~every
+    inside[mixed] = meshes.contains(mesh, points[mixed])
     return inside
