@@ -47,9 +47,10 @@ from .io import (
     load_frames,
     write_checkpoint,
     write_json,
+    write_npz,
 )
 from .physics.water import IMAGE_OVERFLOW
-from .render import View, animation, preview
+from .render import Solid, View, animation, collider_solid, preview
 from .rollout import advance_jit, initialize, initialize_jit
 from .scene import Scene
 from .surface import material_surfaces
@@ -200,6 +201,8 @@ def simulate(
     times = [float(t) for t in ckpt.times] if ckpt else []
     formats, every = scene.output["formats"], scene.output["checkpoint_every"]
     writer = FrameWriter(out, formats, times) if out is not None else None
+    if out is not None:
+        _write_solid(out, cfg)
     summary = {
         "scene": scene.name,
         "dim": cfg.dim,
@@ -320,7 +323,7 @@ def simulate(
                     raise Interrupted(k)
         summary["particles_final"] = _counts(frames[-1]["kind"])
         if out is not None and scene.output["preview"]:
-            view = View(cfg.lower, cfg.upper, cfg.spacing)
+            view = View(cfg.lower, cfg.upper, cfg.spacing, _solid(out))
             preview(frames, out / "preview.png", view)
             animation(frames, out / "animation.gif", view)
     except BaseException as e:
@@ -346,8 +349,29 @@ def redraw(out_dir: str | Path) -> list[Path]:
         raise OutputError(
             f"cannot read the domain of the run from {out / 'summary.json'}: {e}"
         ) from None
-    view = View(tuple(domain["lower"]), tuple(domain["upper"]), float(domain["spacing"]))
+    view = View(
+        tuple(domain["lower"]), tuple(domain["upper"]), float(domain["spacing"]), _solid(out)
+    )
     paths = [out / "preview.png", out / "animation.gif"]
     preview(frames, paths[0], view)
     animation(frames, paths[1], view)
     return paths
+
+
+COLLIDERS_FILE = "colliders.npz"  # OUT/colliders.npz: the Solid the previews draw
+
+
+def _write_solid(out: Path, cfg) -> None:
+    """Write OUT/colliders.npz, the colliders as the previews draw them, for a run with any."""
+    if cfg.colliders is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        write_npz(out / COLLIDERS_FILE, collider_solid(cfg.colliders)._asdict())
+
+
+def _solid(out: Path) -> Solid | None:
+    """The Solid of OUT/colliders.npz, or None when the run had no colliders."""
+    path = out / COLLIDERS_FILE
+    if not path.is_file():
+        return None
+    with np.load(path) as data:
+        return Solid(data["origin"], float(data["cell"]), data["inside"])

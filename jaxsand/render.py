@@ -3,7 +3,8 @@
     preview    a PNG of up to four frames spread over the run
     animation  a GIF of the frames in order
 2D frames are drawn in the x–y plane; 3D frames as a side projection onto x–z and in a
-perspective view. Water is blue; sand is tan when dry and darkens with its saturation, and a
+perspective view. Static colliders are grey on the plane panels (a 2D collider's section, a 3D
+one's side projection). Water is blue; sand is tan when dry and darkens with its saturation, and a
 colour bar of the saturation is added when some sand is wet.
 """
 
@@ -28,6 +29,7 @@ from .core.state import SAND, WATER
 COLORS = {WATER: "#1f6fd1", SAND: "#d2b48c"}
 LABELS = {WATER: "water", SAND: "sand"}
 WET_SAND = "#5c4025"  # sand of saturation 1
+SOLID = "#9a9a9a"  # the colliders
 SATURATION = LinearSegmentedColormap.from_list("saturation", [COLORS[SAND], WET_SAND])
 PANELS = 4  # frames in a preview
 PANEL_W = 4.0  # width of one panel [in]
@@ -37,16 +39,37 @@ ANIMATION_DPI = 80
 MAX_3D_POINTS = 20_000  # the perspective view draws every k-th particle beyond this many
 
 
+class Solid(NamedTuple):
+    """The static colliders as the plane panels draw them (grey): inside [n0, n1] bool on a grid
+    of nodes origin [2] + cell · (i, j) in the x–y plane (2D) or the x–z side projection (3D)."""
+
+    origin: np.ndarray
+    cell: float
+    inside: np.ndarray
+
+
+def collider_solid(field) -> Solid:
+    """The Solid of a ``core.params.ColliderField``: its section (2D), or where any node along
+    y is inside a collider (3D)."""
+    inside = np.asarray(field.phi) < 0.0
+    origin = np.asarray(field.origin, dtype=np.float64)
+    if inside.ndim == 3:
+        inside, origin = np.any(inside, axis=1), origin[[0, 2]]
+    return Solid(origin, float(field.cell), inside)
+
+
 class View(NamedTuple):
     """Where frames are drawn.
 
     lower, upper  [d] the domain box [m]
     spacing       the initial particle spacing [m] (sets the marker size)
+    solid         the colliders to draw on the plane panels (``collider_solid``), or None
     """
 
     lower: tuple[float, ...]
     upper: tuple[float, ...]
     spacing: float
+    solid: Solid | None = None
 
     @property
     def dim(self) -> int:
@@ -87,6 +110,15 @@ def _plane_axes(ax, view: View) -> None:
     ax.tick_params(labelsize=7)
     ax.set_xlabel("x [m]", fontsize=8)
     ax.set_ylabel(("y" if view.dim == 2 else "z") + " [m]", fontsize=8)
+    if view.solid is not None:
+        o, c, inside = view.solid
+        n0, n1 = inside.shape
+        rgba = np.zeros((n1, n0, 4))
+        rgba[inside.T] = to_rgba(SOLID)
+        extent = (o[0] - c / 2, o[0] + c * (n0 - 0.5), o[1] - c / 2, o[1] + c * (n1 - 0.5))
+        ax.imshow(rgba, origin="lower", extent=extent, interpolation="nearest", zorder=0)
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[vert], hi[vert])
 
 
 def _plane_scatter(ax, frame: dict, view: View) -> list:

@@ -84,11 +84,18 @@ def one(material: str, x, y) -> dict:
 
 
 @pytest.fixture(scope="module")
-def dropped(slab):
+def dropped_out(tmp_path_factory):
+    return tmp_path_factory.mktemp("dropped")
+
+
+@pytest.fixture(scope="module")
+def dropped(slab, dropped_out):
     """A sand particle and a water particle dropped onto the slab tilted by 25° (< φ): the
-    frames of the run."""
+    result of the run, written to ``dropped_out`` with its preview."""
     bodies = [one("sand", 0.50, 0.36), one("water", 0.35, 0.33)]  # water slides away from sand
-    return jaxsand.simulate(load_scene(scene_2d(slab, 25.0, bodies)), out_dir=None)
+    scene = scene_2d(slab, 25.0, bodies)
+    scene["output"] = {"formats": ["npz"], "preview": True}
+    return jaxsand.simulate(load_scene(scene), out_dir=dropped_out, progress=False)
 
 
 def test_particle_falling_onto_a_mesh_collider_stops_on_it(dropped):
@@ -375,3 +382,27 @@ def test_open_mesh_collider_has_the_inside_of_the_mesh_body():
     inside = contains(mesh, p[clear])
     assert 200 < inside.sum() < clear.sum() - 200  # points on both sides
     assert np.array_equal(phi[clear] < 0, inside)
+
+
+def test_previews_draw_the_colliders(dropped, dropped_out):
+    """The run wrote OUT/colliders.npz; its preview, and the one `jaxsand render` redraws,
+    show the slab in the colliders' grey over about the share of the panel it covers."""
+    from matplotlib.colors import to_rgba
+    from PIL import Image
+
+    from jaxsand.driver import redraw
+    from jaxsand.render import SOLID
+
+    assert (dropped_out / "colliders.npz").is_file()
+    grey = (np.array(to_rgba(SOLID)[:3]) * 255).round()
+
+    def grey_share(path):
+        rgb = np.asarray(Image.open(path).convert("RGB")).astype(float)
+        return np.mean(np.all(np.abs(rgb - grey) < 2, axis=-1))
+
+    first = grey_share(dropped_out / "preview.png")
+    (dropped_out / "preview.png").unlink()
+    redraw(dropped_out)
+    assert grey_share(dropped_out / "preview.png") == pytest.approx(first)
+    # the slab fills about 40 % of the 0.6 x 0.4 m domain; the panels a good part of the image
+    assert 0.05 < first < 0.4
