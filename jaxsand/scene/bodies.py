@@ -15,7 +15,7 @@ import numpy as np
 from ..core.state import SAND, WATER
 from ..sph import kernels
 from . import mesh as meshes
-from .table import AXES, REQUIRED, SceneError, Table, check_box
+from .table import AXES, REQUIRED, SceneError, Table, check_box, shaped_tables
 
 SHAPES = {
     "box": ("lower", "upper"),
@@ -58,22 +58,9 @@ def parse_bodies(
     files are resolved against ``base`` (default: the current directory)."""
     if raw is None or raw == []:
         raise SceneError("no bodies: add at least one [[body]] table (material, shape, ...)")
-    if not isinstance(raw, list):
-        raise SceneError("[[body]] must be an array of tables: write [[body]] once per body")
     tol = 1e-9 * float(np.max(upper - lower))
     bodies = []
-    for i, entry in enumerate(raw, start=1):
-        label = f"[[body]] {i}"
-        if not isinstance(entry, dict):
-            raise SceneError(f"{label} must be a table, got {entry!r}")
-        shape = entry.get("shape")
-        if shape not in SHAPES:
-            raise SceneError(
-                f"{label} shape must be one of {', '.join(repr(s) for s in SHAPES)}, got {shape!r}"
-            )
-        table = Table(
-            f"{label} ({shape})", entry, ("material", "shape", "velocity") + SHAPES[shape]
-        )
+    for _, shape, table in shaped_tables(raw, "body", SHAPES, ("material", "velocity")):
         kind = MATERIALS[table.choice("material", tuple(MATERIALS))]
         velocity = table.vector("velocity", dim, [0.0] * dim)
         if shape == "mesh":

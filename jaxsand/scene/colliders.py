@@ -43,7 +43,7 @@ import numpy as np
 from ..core.params import ColliderField
 from . import mesh as meshes
 from .bodies import place_mesh
-from .table import SceneError, Table, check_box
+from .table import SceneError, check_box, shaped_tables
 
 SHAPES = {"mesh": ("file", "scale", "rotate", "translate"), "box": ("lower", "upper")}
 CELL = 0.5  # grid node spacing [spacings]
@@ -72,20 +72,9 @@ def parse_colliders(
     Returns (None, ()) without colliders."""
     if raw is None or raw == []:
         return None, ()
-    if not isinstance(raw, list):
-        raise SceneError("[[collider]] must be an array of tables: write [[collider]] once each")
     cell, pad = CELL * spacing, PAD * spacing
     shapes, infos = [], []
-    for i, entry in enumerate(raw, start=1):
-        label = f"[[collider]] {i}"
-        if not isinstance(entry, dict):
-            raise SceneError(f"{label} must be a table, got {entry!r}")
-        shape = entry.get("shape")
-        if shape not in SHAPES:
-            raise SceneError(
-                f"{label} shape must be one of {', '.join(repr(s) for s in SHAPES)}, got {shape!r}"
-            )
-        table = Table(f"{label} ({shape})", entry, ("shape",) + SHAPES[shape])
+    for _, shape, table in shaped_tables(raw, "collider", SHAPES):
         if shape == "box":
             lo, hi = table.vector("lower", dim), table.vector("upper", dim)
             check_box(table.label, lo, hi)

@@ -15,6 +15,28 @@ class SceneError(ValueError):
     """A scene file or dict is malformed; the message names the key and what it allows."""
 
 
+def shaped_tables(raw: list, name: str, shapes: dict[str, tuple[str, ...]], common=()):
+    """The entries of the array of tables [[name]] (``raw``, a non-empty list), each checked to
+    be a table whose ``shape`` is a key of ``shapes``: a list of (label, shape, Table) with the
+    keys "shape", ``common`` and those of its shape allowed."""
+    if not isinstance(raw, list):
+        raise SceneError(f"[[{name}]] must be an array of tables: write [[{name}]] once each")
+    out = []
+    for i, entry in enumerate(raw, start=1):
+        label = f"[[{name}]] {i}"
+        if not isinstance(entry, dict):
+            raise SceneError(f"{label} must be a table, got {entry!r}")
+        shape = entry.get("shape")
+        if shape not in shapes:
+            raise SceneError(
+                f"{label} shape must be one of {', '.join(repr(s) for s in shapes)}, got {shape!r}"
+            )
+        out.append(
+            (label, shape, Table(f"{label} ({shape})", entry, (*common, "shape", *shapes[shape])))
+        )
+    return out
+
+
 class Table:
     """One table of the scene with typed, validated getters; unknown keys are rejected."""
 
