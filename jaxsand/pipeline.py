@@ -4,8 +4,8 @@ Each stage is a function ``stage(ctx) -> (ctx, report or None)`` in the module o
 (``jaxsand.core.context``); its report is filed under the stage's name in the step's diagnostics.
 The forces on sand (water's reaction, gravity, damping) are summed before the sand stage, because
 its yield test weighs every force a particle feels; the integrate stage alone moves particles.
-Stages of later sections (porous flow after the neighbors, adaptive sampling after integration)
-slot into ``STAGES``.
+Porous flow (thesis 3.4–3.5) runs after the neighbors; stages of later sections (adaptive
+sampling after integration) slot into ``STAGES``.
 """
 
 from __future__ import annotations
@@ -16,12 +16,13 @@ from .core.context import Context
 from .core.diagnostics import Diagnostics
 from .core.params import Config, Params
 from .core.state import State
-from .physics import coupling, motion, water
+from .physics import coupling, motion, porous, water
 from .physics.sand import stage as sand
 from .sph.neighbors import NeighborList, neighbors_stage
 
 STAGES = (
     neighbors_stage,  # neighbor lists (Verlet skin)
+    porous.porous_stage,  # absorption, diffusion, emission (eqs. 21-30); under PorousConfig.enabled
     water.densities_stage,  # wall images, eq. (6), eq. (7)
     water.forces_stage,  # eqs. (4)-(5), artificial viscosity, surface tension, walls
     coupling.stage_fn,  # the reaction on sand of water's pair forces

@@ -40,6 +40,16 @@ class SandParams(NamedTuple):
     artificial_viscosity  Monaghan's α between sand particles (elastoplastic law)
     yield_temperature     width of the smooth relaxation of the yield switch     [Pa]
                           (rigid-cluster model with SandConfig.smooth_yield only)
+    porosity              initial porosity φ0 of the sand (thesis eq. 24)
+    permeability          intrinsic permeability κ of Darcy's law (eqs. 26–29)   [m²]
+    capillary_pressure    k_c of the capillary potential Ψ = k_c (1 − s) (eqs. 22–23)  [Pa]
+    pore_modulus          k_p of the pore pressure p = k_p (s^7 − 1), s > 1 (eq. 25)   [Pa]
+    effective_stress      β of the effective stress σ' = σ + β p I (eq. 32)
+    capillary_cohesion    c_cap, the cohesion damp sand gains (MODEL.md 3.4)     [Pa]
+    peak_saturation       the saturation s_p at which the capillary cohesion peaks
+    drag                  rate c_d of the water–sand interface drag (thesis 3.5)  [1/s]
+
+    The porous fields act only under PorousConfig.enabled (``physics.porous``).
 
     φ and c mean what they mean in a soil lab: the elastoplastic law's Drucker–Prager cone is
     matched to the Mohr–Coulomb criterion τ = c + σ_n tan φ in plane strain
@@ -53,6 +63,14 @@ class SandParams(NamedTuple):
     poisson_ratio: jnp.ndarray
     artificial_viscosity: jnp.ndarray
     yield_temperature: jnp.ndarray
+    porosity: jnp.ndarray
+    permeability: jnp.ndarray
+    capillary_pressure: jnp.ndarray
+    pore_modulus: jnp.ndarray
+    effective_stress: jnp.ndarray
+    capillary_cohesion: jnp.ndarray
+    peak_saturation: jnp.ndarray
+    drag: jnp.ndarray
 
 
 class Params(NamedTuple):
@@ -90,6 +108,14 @@ DEFAULTS = {
         "poisson_ratio": 0.3,
         "artificial_viscosity": 0.1,
         "yield_temperature": 1.0,
+        "porosity": 0.4,
+        "permeability": 1.0e-10,
+        "capillary_pressure": 2000.0,
+        "pore_modulus": 300.0,
+        "effective_stress": 1.0,
+        "capillary_cohesion": 0.0,
+        "peak_saturation": 0.05,
+        "drag": 0.0,
     },
 }
 _RECORDS = {"water": WaterParams, "sand": SandParams}
@@ -167,6 +193,31 @@ class NeighborConfig:
         return dataclasses.replace(self, **changes)
 
 
+@dataclasses.dataclass(frozen=True)
+class PorousConfig:
+    """Switches and static sizes of the porous stage (``physics.porous``, thesis 3.4–3.5).
+
+    enabled           sand is porous: the porous stage runs after the neighbors, and the sand
+                      law feels absorbed water (eqs. 31–32, wet cohesion, interface drag);
+                      False leaves all of it out of the compiled step
+    max_emit          water particles one step may draw from the free pool (case C)
+    release_fraction  a water particle whose mass falls below this share of ρ_w Δx^d hands the
+                      rest to its sand neighbor with the most room and is released (case B)
+    emit_fraction     the excess over a sand particle's pore volume, as a share of ρ_w Δx^d,
+                      above which a surface particle with no water near emits a new one (case C)
+    max_diffusion     the largest explicit diffusion number Δt·(∂ṁ_f/∂m_f) the stage accepts
+    """
+
+    enabled: bool = False
+    max_emit: int = 16
+    release_fraction: float = 0.02
+    emit_fraction: float = 0.05
+    max_diffusion: float = 0.5
+
+    def replace(self, **changes) -> PorousConfig:
+        return dataclasses.replace(self, **changes)
+
+
 SAND_MODELS = ("elastoplastic", "clusters")
 
 
@@ -216,6 +267,7 @@ class Config:
                      (one [C, K] gather)
     neighbors        NeighborConfig
     sand             SandConfig
+    porous           PorousConfig
     """
 
     dim: int
@@ -231,6 +283,7 @@ class Config:
     pair_sum: str = "scan"
     neighbors: NeighborConfig = NeighborConfig()
     sand: SandConfig = SandConfig()
+    porous: PorousConfig = PorousConfig()
 
     def __post_init__(self):
         if self.dim not in (2, 3):
@@ -263,8 +316,9 @@ class Config:
         )
 
     def replace(self, **changes) -> Config:
-        """A copy with ``changes``; a dict for ``neighbors`` or ``sand`` changes those fields."""
-        for key in ("neighbors", "sand"):
+        """A copy with ``changes``; a dict for ``neighbors``, ``sand`` or ``porous`` changes those
+        fields."""
+        for key in ("neighbors", "sand", "porous"):
             if isinstance(changes.get(key), dict):
                 changes[key] = getattr(self, key).replace(**changes[key])
         return dataclasses.replace(self, **changes)

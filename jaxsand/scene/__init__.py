@@ -25,11 +25,13 @@ from ..backends import resolve
 from ..boundary.images import face_sets
 from ..core.params import (
     BACKENDS,
+    DEFAULTS,
     PAIR_SUMS,
     SAND_MODELS,
     Config,
     NeighborConfig,
     Params,
+    PorousConfig,
     SandConfig,
     make_params,
 )
@@ -69,6 +71,14 @@ _SECTIONS = {
         "artificial_viscosity",
         "smooth_yield",
         "yield_temperature",
+        "porosity",
+        "permeability",
+        "capillary_pressure",
+        "capillary_cohesion",
+        "peak_saturation",
+        "pore_modulus",
+        "effective_stress",
+        "drag",
     ),  # fmt: skip
     "neighbors": ("capacity", "cell_capacity", "skin", "wall_capacity", "backend", "pair_sum"),
     "output": ("formats", "preview", "checkpoint_every"),
@@ -172,6 +182,8 @@ def _build(data: dict, default_name: str, base: Path | None = None) -> Scene:
     )
     if yield_temperature is not None:  # else the default of make_params
         sand["yield_temperature"] = yield_temperature
+    porous = _porous(snd)
+    sand.update(porous)
     neighbor_capacity = nbr.integer("capacity", None, positive=True)
     cell_capacity = nbr.integer("cell_capacity", None, positive=True)
     wall_capacity = nbr.integer("wall_capacity", None, positive=True)
@@ -188,7 +200,9 @@ def _build(data: dict, default_name: str, base: Path | None = None) -> Scene:
     }
 
     bodies = parse_bodies(data.get("body"), dim, lower, upper, base)
-    x, v, kind = sample(bodies, lower, upper, spacing)
+    x, v, kind, sat = sample(bodies, lower, upper, spacing)
+    if np.any(sat > 0) and not porous:
+        raise SceneError("[[body]] saturation needs porous sand: set [sand] porosity (e.g. 0.4)")
     n = x.shape[0]
     capacity = dom.integer("capacity", None, positive=True)
     if capacity is None:
@@ -235,6 +249,7 @@ def _build(data: dict, default_name: str, base: Path | None = None) -> Scene:
         pair_sum=pair_sum,
         neighbors=NeighborConfig(skin=skin),
         sand=SandConfig(enabled=bool(np.any(kind == SAND)), model=model, smooth_yield=smooth_yield),
+        porous=PorousConfig(enabled=bool(porous) and bool(np.any(kind == SAND))),
     )
     cfg = resolve(_search_sizes(cfg, neighbor_capacity, cell_capacity))
     cfg = cfg.replace(neighbors={"wall_capacity": wall_capacity or _wall_rows(cfg, x)})
@@ -249,6 +264,12 @@ def _build(data: dict, default_name: str, base: Path | None = None) -> Scene:
         h=state.h.at[:n].set(jnp.float32(support)),
         rho=state.rho.at[:n].set(jnp.asarray(rho0, jnp.float32)),
     )
+    if porous:  # the pores' water of the bodies' saturation, at the porosity φ0 of the lattice
+        held = sat * rho_water * porous["porosity"] * mass / rho_sand
+        state = state._replace(
+            absorbed=state.absorbed.at[:n].set(jnp.asarray(held, jnp.float32)),
+            saturation=state.saturation.at[:n].set(jnp.asarray(sat, jnp.float32)),
+        )
     return Scene(
         cfg,
         make_params(gravity=GRAVITY, sound_speed=c0, damping=damping, water=water, sand=sand),
@@ -261,6 +282,30 @@ def _build(data: dict, default_name: str, base: Path | None = None) -> Scene:
         name,
         mesh_infos(bodies),
     )
+
+
+def _porous(snd: Table) -> dict:
+    """The porous keys of [sand] -> the SandParams fields they set, {} when the sand is not
+    porous ([sand] porosity absent or 0; then no other porous key may be given). Ranges:
+    porosity in [0, 1), peak_saturation in (0, 1), the others >= 0 (permeability > 0)."""
+    keys = ("permeability", "capillary_pressure", "capillary_cohesion", "peak_saturation",
+            "pore_modulus", "effective_stress", "drag")  # fmt: skip
+    porosity = snd.number("porosity", 0.0, nonnegative=True)
+    if not porosity < 1.0:
+        raise snd.fail("porosity", f"must be in [0, 1), got {porosity:g}")
+    if porosity == 0.0:
+        given = [k for k in keys if k in snd.data]
+        if given:
+            raise snd.fail(given[0], "needs porous sand: set [sand] porosity (e.g. 0.4)")
+        return {}
+    sand = DEFAULTS["sand"]
+    out = {"porosity": porosity}
+    out["permeability"] = snd.number("permeability", sand["permeability"], positive=True)
+    for k in keys[1:]:
+        out[k] = snd.number(k, sand[k], nonnegative=True)
+    if not 0.0 < out["peak_saturation"] < 1.0:
+        raise snd.fail("peak_saturation", f"must be in (0, 1), got {out['peak_saturation']:g}")
+    return out
 
 
 def _check_top_level(data: dict, default_name: str) -> str:

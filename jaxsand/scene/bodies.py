@@ -36,6 +36,7 @@ class Body(NamedTuple):
     upper: np.ndarray
     geometry: dict  # shape parameters
     velocity: np.ndarray  # [d]
+    saturation: float = 0.0  # initial pore saturation of a sand body, in [0, 1]
 
 
 def lattice_density(spacing: float, support: float, dim: int) -> float:
@@ -72,10 +73,17 @@ def parse_bodies(
                 f"{label} shape must be one of {', '.join(repr(s) for s in SHAPES)}, got {shape!r}"
             )
         table = Table(
-            f"{label} ({shape})", entry, ("material", "shape", "velocity") + SHAPES[shape]
+            f"{label} ({shape})",
+            entry,
+            ("material", "shape", "velocity", "saturation") + SHAPES[shape],
         )
         kind = MATERIALS[table.choice("material", tuple(MATERIALS))]
         velocity = table.vector("velocity", dim, [0.0] * dim)
+        saturation = table.number("saturation", 0.0)
+        if kind != SAND and "saturation" in entry:
+            raise table.fail("saturation", "is a key of sand bodies only (the pores' water)")
+        if not 0.0 <= saturation <= 1.0:
+            raise table.fail("saturation", f"must be in [0, 1], got {saturation:g}")
         if shape == "mesh":
             if dim != 3:
                 raise SceneError(f"{table.label} needs a 3D domain ([domain] dim = 3), got {dim}")
@@ -104,7 +112,7 @@ def parse_bodies(
                     f"{table.label} reaches outside the domain on axis {AXES[a]}: it spans "
                     f"[{lo[a]:g}, {hi[a]:g}], the domain [{lower[a]:g}, {upper[a]:g}]"
                 )
-        bodies.append(Body(table.label, kind, shape, lo, hi, geometry, velocity))
+        bodies.append(Body(table.label, kind, shape, lo, hi, geometry, velocity, saturation))
     return bodies
 
 
@@ -153,14 +161,14 @@ def _contains(body: Body, p: np.ndarray, tol: float) -> np.ndarray:
 def sample(bodies: list[Body], lower: np.ndarray, upper: np.ndarray, spacing: float):
     """Particles of the bodies on the global lattice of cell centres; first body wins.
 
-    Returns x [n, d], v [n, d], kind [n]. Only the lattice points inside each body's bounding
-    box are visited.
+    Returns x [n, d], v [n, d], kind [n], saturation [n]. Only the lattice points inside each
+    body's bounding box are visited.
     """
     dim = lower.shape[0]
     n_axis = np.floor((upper - lower) / spacing + 1e-6).astype(np.int64)
     taken = np.zeros(int(np.prod(n_axis)), dtype=bool)
     tol = 1e-6 * spacing
-    xs, vs, kinds = [], [], []
+    xs, vs, kinds, sats = [], [], [], []
     for body in bodies:
         i_lo = np.maximum(np.ceil((body.lower - lower) / spacing - 0.5 - 1e-6), 0).astype(np.int64)
         i_hi = np.minimum(np.floor((body.upper - lower) / spacing - 0.5 + 1e-6), n_axis - 1)
@@ -180,4 +188,5 @@ def sample(bodies: list[Body], lower: np.ndarray, upper: np.ndarray, spacing: fl
         xs.append(p[inside][fresh])
         vs.append(np.broadcast_to(body.velocity, (flat.size, dim)))
         kinds.append(np.full(flat.size, body.kind, dtype=np.int32))
-    return np.concatenate(xs), np.concatenate(vs), np.concatenate(kinds)
+        sats.append(np.full(flat.size, body.saturation))
+    return tuple(np.concatenate(a) for a in (xs, vs, kinds, sats))
