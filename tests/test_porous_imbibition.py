@@ -8,6 +8,7 @@ for a strip a few particles thick (``strip_law``; docs/model_notes.md derives it
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.special import erfcinv
@@ -192,3 +193,31 @@ def test_the_laplacian_factor_is_one_inside_a_thick_bed():
     lam, phi = strip_rows(rows=15)
     assert lam[7] == pytest.approx(1.0, rel=0.03) and phi[7] == pytest.approx(PHI0, abs=1e-6)
     assert strip_law() < 0.8 / PHI0
+
+
+def wetting_depth(state) -> jax.Array:
+    """The depth of the water the strip holds: Σ m_f (x − x_face) / Σ m_f [m], a smooth measure
+    of the wetting front (the centroid of the absorbed water)."""
+    sand = state.kind == SAND
+    held = jnp.where(sand, state.absorbed, 0.0)
+    return jnp.sum(held * (state.x[:, 0] - POOL)) / jnp.sum(held)
+
+
+def test_the_wetting_depth_has_a_gradient_in_permeability_that_matches_its_secant(scene):
+    """Acceptance (f), first part: d(depth)/d(ln κ) by reverse mode through 200 steps within 25 %
+    of the secant over ±10 % of κ, and positive (more permeable, deeper)."""
+    state, nbrs, _ = ro.initialize_jit(scene.state, scene.params, scene.cfg)
+
+    def depth(log_kappa):
+        params = with_leaf(scene.params, "sand.permeability", jnp.exp(log_kappa))
+        final, _, _ = ro.advance(state, nbrs, params, scene.cfg, 200)
+        return wetting_depth(final)
+
+    value_and_grad = jax.jit(jax.value_and_grad(depth))  # one compilation for the three points
+    log_k = jnp.log(jnp.float32(KAPPA))
+    d0, grad = value_and_grad(log_k)
+    step = float(np.log(1.1))
+    ends = [float(value_and_grad(log_k + e)[0]) for e in (step, -step)]
+    secant = (ends[0] - ends[1]) / (2 * step)
+    print(f"depth {float(d0):.4g} m, gradient {float(grad):.4g}, secant {secant:.4g}")
+    assert secant > 0 and float(grad) == pytest.approx(secant, rel=0.25)

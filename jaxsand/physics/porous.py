@@ -39,6 +39,7 @@ from ..core.formula import F, formula, maximum, minimum
 from ..core.params import Config, Params
 from ..core.state import SAND, WATER, State, allocate, place, release
 from ..sph.pairs import FAR, pad, pair_pass
+from ..sph.tensor import safe_norm
 from .water import DensitySide, density_pass, inverse_r2, safe_support, wall_images
 
 PORE_GAMMA = 7.0  # the Tait-like exponent of the pore pressure (eq. 25)
@@ -421,8 +422,8 @@ def emit(state: State, nbrs, fields: PorousFields, params: Params, cfg: Config):
     side = ColourSide(fields.vol, sand.astype(excess.dtype))
     inputs = PassInputs(state.x, None, safe_support(state), side, ())
     grad_c = colour_gradient_pass(inputs, PassLists(nbr), cfg)
-    norm = jnp.sqrt(jnp.sum(grad_c * grad_c, axis=1, keepdims=True))
-    outward = -grad_c / jnp.where(norm > 0, norm, 1.0)
+    norm, pos = safe_norm(jnp.sum(grad_c * grad_c, axis=1))
+    outward = -grad_c / jnp.where(pos, norm, 1.0)[:, None]
     parent = jnp.minimum(grant.parent, c - 1)
     state = place(
         state,
