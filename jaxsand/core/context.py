@@ -19,6 +19,7 @@ class Context(NamedTuple):
     p       [C] pressure (eq. 7)
     acc     [C, d] the acceleration of every particle, summed by the force stages
     rigid   (weight [C], mask [C], labels [C]) of the rigid sand, or None
+    pore    [C] the pore pressure of the sand (thesis eq. 25) from the porous stage, or None
     """
 
     state: State
@@ -29,6 +30,7 @@ class Context(NamedTuple):
     p: Any = None
     acc: Any = None
     rigid: Any = None
+    pore: Any = None
 
 
 def stage(name: str):

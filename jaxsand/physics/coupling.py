@@ -1,14 +1,70 @@
-"""Sand–water coupling: the reaction on sand of the forces water feels from sand."""
+"""Sand–water coupling: the reaction on sand of the forces water feels from sand, and, with porous
+sand, the drag between water and sand at their interface (thesis 3.5)."""
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
+from ..backends import PassInputs, PassLists, Term
 from ..core.context import Context, stage
+from ..core.formula import F, formula
 from ..core.params import Config, Params
 from ..core.state import SAND, WATER, State
-from .water import pair_acceleration
+from ..sph.pairs import pair_pass
+from .water import pair_acceleration, safe_support
+
+
+@formula
+def interface_drag(w, m_j, rho_i, rho_j, cross, rate):
+    """Thesis 3.5 (Bell et al. 2005; Clavet et al. 2005), reconstructed as a linear drag between a
+    water and a sand particle: the pair force F_ij = −c_d (2 m_i m_j/(ρ_i + ρ_j)) W̄_ij v_ij, so
+    F_ji = −F_ij (momentum is conserved) and the relative velocity of a particle surrounded by
+    the other material relaxes at the rate c_d (Σ_j V_j W̄_ij ≈ 1). ``cross`` = 1 for a water–sand
+    pair, 0 otherwise. Returns c_v with a_ij = c_v v_ij."""
+    return -rate * cross * F(2.0) * m_j / (rho_i + rho_j) * w
+
+
+class DragSide(NamedTuple):
+    """Per-particle scalars of the drag, [C] each: mass (sand with its absorbed water), rho, and
+    water, sand (1.0 where the particle is of that material)."""
+
+    mass: jnp.ndarray
+    rho: jnp.ndarray
+    water: jnp.ndarray
+    sand: jnp.ndarray
+
+
+class DragCoefficients(NamedTuple):
+    """rate c_d [1/s], the traced constant of the drag."""
+
+    rate: jnp.ndarray
+
+
+@formula
+def drag_term(i, j, r2, vx, w, f, hbar, side, coef):
+    """``interface_drag`` of the pair (i, j): (c_x, c_v) = (0, c_v)."""
+    cross = side.water[i] * side.sand[j] + side.sand[i] * side.water[j]
+    c_v = interface_drag(w, side.mass[j], side.rho[i], side.rho[j], cross, coef.rate)
+    return w * F(0.0), c_v
+
+
+drag_pass = pair_pass(Term("neighbors", drag_term, vector=True))
+
+
+def drag_acceleration(state: State, nbr, params: Params, cfg: Config) -> jnp.ndarray:
+    """[C, d] the acceleration of every particle from ``interface_drag`` (sand rows divided by the
+    wet mass m + m_f). nbr [C, K]; state.rho of this step."""
+    sand, water = state.kind == SAND, state.kind == WATER
+    mass = jnp.where(sand, state.mass + state.absorbed, state.mass)
+    rho = jnp.where(state.alive & (state.rho > 0), state.rho, 1.0)
+    side = DragSide(mass, rho, water.astype(rho.dtype), sand.astype(rho.dtype))
+    inputs = PassInputs(
+        state.x, state.v, safe_support(state), side, DragCoefficients(params.sand.drag)
+    )
+    return drag_pass(inputs, PassLists(nbr), cfg)
 
 
 def water_force_on_sand(state: State, nbr, rho, p, params: Params, cfg: Config) -> jnp.ndarray:
@@ -34,13 +90,22 @@ def water_force_on_sand(state: State, nbr, rho, p, params: Params, cfg: Config) 
 @stage("coupling")
 def stage_fn(ctx: Context):
     """ctx.acc on sand rows += the reaction of water's pair forces (``water_force_on_sand``)
-    divided by the mass; skipped unless both materials are present."""
+    divided by the mass (with its absorbed water); with porous sand (PorousConfig.enabled), every
+    row += ``drag_acceleration``; skipped unless both materials are present."""
     s = ctx.state
     sand = s.kind == SAND
+    both = jnp.any(s.kind == WATER) & jnp.any(sand)
     force = jax.lax.cond(
-        jnp.any(s.kind == WATER) & jnp.any(sand),
+        both,
         lambda: water_force_on_sand(s, ctx.nbrs.nbr, s.rho, ctx.p, ctx.params, ctx.cfg),
         lambda: jnp.zeros_like(s.x),
     )
-    m = jnp.where(sand, s.mass, 1.0)
-    return ctx._replace(acc=ctx.acc + jnp.where(sand[:, None], force / m[:, None], 0.0)), None
+    m = jnp.where(sand, s.mass + s.absorbed, 1.0)
+    acc = ctx.acc + jnp.where(sand[:, None], force / m[:, None], 0.0)
+    if ctx.cfg.porous.enabled:
+        acc = acc + jax.lax.cond(
+            both,
+            lambda: drag_acceleration(s, ctx.nbrs.nbr, ctx.params, ctx.cfg),
+            lambda: jnp.zeros_like(s.x),
+        )
+    return ctx._replace(acc=acc), None

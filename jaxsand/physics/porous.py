@@ -447,7 +447,8 @@ def emit(state: State, nbrs, fields: PorousFields, params: Params, cfg: Config):
 def porous_stage(ctx: Context):
     """Porous flow after the neighbors (thesis fig. 3.9): ``exchange`` (cases A, B, C),
     ``hand_over`` (B), ``emit`` (C), and state.absorbed and state.saturation (eq. 21) after
-    them; left out of the compiled step (no report) unless PorousConfig.enabled."""
+    them; ctx.pore, the pore pressure (eq. 25) the sand law's effective stress reads (eq. 32);
+    left out of the compiled step (no report) unless PorousConfig.enabled."""
     cfg = ctx.cfg
     if not cfg.porous.enabled:
         return ctx, None
@@ -477,4 +478,4 @@ def porous_stage(ctx: Context):
         diffusion=ex.diffusion,
         pool_short=short.astype(jnp.int32),
     )
-    return ctx._replace(state=s, nbrs=nbrs), report
+    return ctx._replace(state=s, nbrs=nbrs, pore=fields.pore_pressure), report

@@ -33,6 +33,7 @@ from ...core.state import SAND, State
 from ...sph.operators import correction_matrix, divergence_weight, gradient_pair, gradient_sums
 from ...sph.pairs import geometric_sum, image_geometric_sum
 from ...sph.tensor import safe_norm, trace
+from ..porous import effective_stress_total, wet_cohesion, wet_density
 from ..water import artificial_viscosity_acceleration, inverse_r2
 
 
@@ -116,10 +117,11 @@ def return_map(sigma, alpha, k):
 
 
 def geostatic_stress(state: State, params: Params, cfg: Config) -> jnp.ndarray:
-    """The stress of sand at rest under its own weight: σ_v = −ρ_s0 g z_d along gravity and
+    """The stress of sand at rest under its own weight: σ_v = −ρ g z_d along gravity and
     K0 σ_v across it, with Jaky's K0 = 1 − sin φ (the earth pressure at rest); z_d the depth
     below the top of the sand in the particle's column (cells of one spacing across), plus half a
-    spacing. Zero off sand. [C, 3, 3]."""
+    spacing; ρ the particle's wet density ρ_s0 + m_f/V (eq. 31, ρ_s0 when dry). Zero off sand.
+    [C, 3, 3]."""
     sand = state.kind == SAND
     up, dx = cfg.dim - 1, cfg.spacing
     lo = jnp.asarray(cfg.lower, state.x.dtype)
@@ -134,7 +136,9 @@ def geostatic_stress(state: State, params: Params, cfg: Config) -> jnp.ndarray:
         n *= c
     top = jax.ops.segment_max(jnp.where(sand, z, -jnp.inf), index, num_segments=n)
     depth = jnp.maximum(top[index] - z, 0.0) + 0.5 * dx
-    sigma_v = -params.sand.density * params.gravity * depth
+    vol = jnp.where(sand, state.mass / params.sand.density, 1.0)
+    rho = wet_density(params.sand.density, jnp.where(sand, state.absorbed, 0.0), vol)
+    sigma_v = -rho * params.gravity * depth
     k0 = 1.0 - jnp.sin(params.sand.friction_angle)
     axis = 2 if cfg.dim == 3 else 1  # the vertical of the 3 × 3 stress
     diag = jnp.full(3, k0).at[axis].set(1.0)
@@ -158,42 +162,46 @@ def stress_acceleration(state: State, nbr, images: Images, stress, params: Param
     where the image sits, + ρ_s0 g (z' − z_j) I (free-slip walls that hold a column at rest
     right down to the floor, as ``boundary.walls.image_pressure`` does for water), and the
     mirrored velocity R v_j. Each pair force is antisymmetric: momentum is conserved.
-    stress [C, 3, 3] -> StressTerms."""
+    stress [C, 3, 3] -> StressTerms.
+
+    Wet sand (thesis eq. 31, ``porous.wet_density``): a particle carries its absorbed water,
+    mass m + m_f and density ρ_s0 + m_f/V with V = m/ρ_s0 (ρ_s0 and m when dry)."""
     d, up = cfg.dim, cfg.dim - 1
     sand = state.kind == SAND
-    rho = params.sand.density
-    inv_rho = 1.0 / rho
-    a = jnp.where(sand[:, None, None], stress[:, :d, :d] * inv_rho**2, 0.0)
-    m = jnp.where(sand, state.mass, 0.0)
+    rho_s = params.sand.density
+    vol = jnp.where(sand, state.mass / rho_s, 1.0)
+    inv_rho = 1.0 / jnp.where(sand, wet_density(rho_s, state.absorbed, vol), rho_s)
+    a = jnp.where(sand[:, None, None], stress[:, :d, :d] * (inv_rho**2)[:, None, None], 0.0)
+    m = jnp.where(sand, state.mass + state.absorbed, 0.0)
     h = jnp.where(state.alive, state.h, 1.0)
     z = state.x[:, up]
     sp = params.sand
-    c_s = wave_speed(sp.youngs_modulus, sp.poisson_ratio, rho)
+    c_s = wave_speed(sp.youngs_modulus, sp.poisson_ratio, rho_s)
     alpha = sp.artificial_viscosity
 
-    def pair(g, a_i, v_i, m_j, a_j, v_j):
+    def pair(g, a_i, v_i, ir_i, m_j, a_j, v_j, ir_j):
         force = jnp.einsum("...ab,...b->...a", a_i + a_j, g.x_ij)
         vx = jnp.sum((v_i - v_j) * g.x_ij, axis=-1)
         av = artificial_viscosity_acceleration(
-            g.f, g.h, vx, inverse_r2(g.r2, g.h), m_j, inv_rho, inv_rho, alpha, c_s
+            g.f, g.h, vx, inverse_r2(g.r2, g.h), m_j, ir_i, ir_j, alpha, c_s
         )
         return (divergence_weight(m_j, g.f)[..., None] * force) + av[..., None] * g.x_ij
 
     def neighbor_term(g, own_i, other_j):
-        (a_i, v_i), (m_j, a_j, v_j, _) = own_i, other_j
-        return pair(g, a_i, v_i, m_j, a_j, v_j)
+        (a_i, v_i, ir_i), (m_j, a_j, v_j, _, ir_j) = own_i, other_j
+        return pair(g, a_i, v_i, ir_i, m_j, a_j, v_j, ir_j)
 
     def image_term(g, own_i, other_j, flip):
-        (a_i, v_i, z_i), (m_j, a_j, v_j, z_j) = own_i, other_j
+        (a_i, v_i, ir_i, z_i), (m_j, a_j, v_j, z_j, ir_j) = own_i, other_j
         r = 1.0 - 2.0 * flip  # the reflection, diagonal
         z_image = z_i - g.x_ij[..., up]
-        lift = params.gravity * (z_image - z_j) * inv_rho
+        lift = params.gravity * (z_image - z_j) * ir_j
         a_image = a_j * r[..., :, None] * r[..., None, :] + lift[..., None, None] * jnp.eye(d)
-        return pair(g, a_i, v_i, m_j, a_image, v_j * r)
+        return pair(g, a_i, v_i, ir_i, m_j, a_image, v_j * r, ir_j)
 
-    other = (m, a, state.v, z)
-    acc = geometric_sum(neighbor_term, state.x, h, (a, state.v), other, nbr, cfg)
-    own = (a, state.v, z)
+    other = (m, a, state.v, z, inv_rho)
+    acc = geometric_sum(neighbor_term, state.x, h, (a, state.v, inv_rho), other, nbr, cfg)
+    own = (a, state.v, inv_rho, z)
     wall = image_geometric_sum(image_term, state.x, h, own, other, nbr, images, cfg)
     keep = sand[:, None]
     return StressTerms(jnp.where(keep, acc, 0.0), jnp.where(keep, wall, 0.0))
@@ -242,16 +250,27 @@ class PlasticReport(NamedTuple):
     REDUCE = {"flags": OR, "n_yielding": LAST, "n_sand": LAST}
 
 
-def elastoplastic_forces(state: State, nbr, images: Images, a_other, params: Params, cfg: Config):
+def elastoplastic_forces(
+    state: State, nbr, images: Images, a_other, params: Params, cfg: Config, pore=None
+):
     """One step of the elastoplastic law (module docstring): nbr [C, K]; images the wall images;
     a_other [C, d] the accelerations that are not the sand's stress (gravity, damping, water;
     sand rows read). Coulomb friction on the faces (μ = tan φ, ``boundary.friction``) acts on the
     velocity the forces predict, and the stress is updated with the velocity gradient of the
-    velocity the step ends with. Returns (PlasticForces, PlasticReport)."""
+    velocity the step ends with. Returns (PlasticForces, PlasticReport).
+
+    Wet sand (thesis 3.4, ``physics.porous``): the state's stress is the skeleton's effective
+    stress σ', the momentum balance divides the total stress σ' − β p I with the pore pressure
+    pore [C] (eq. 32; None without porous flow), the masses and densities carry the absorbed
+    water (eq. 31, ``stress_acceleration``), and the cone's cohesion is the saturation's,
+    c(s) = c_dry + c_cap (s/s_p) e^(1 − s/s_p) (``porous.wet_cohesion``)."""
     dt = cfg.dt
     sand = state.kind == SAND
     sp = params.sand
-    terms = stress_acceleration(state, nbr, images, state.stress, params, cfg)
+    total = state.stress
+    if pore is not None:
+        total = effective_stress_total(state.stress, pore, sp.effective_stress)
+    terms = stress_acceleration(state, nbr, images, total, params, cfg)
     acc = jnp.where(sand[:, None], a_other, 0.0) + terms.neighbors + terms.walls
     friction = jnp.tan(sp.friction_angle)
     acc = acc + floor_friction(state.x, state.v + dt * acc, terms.walls, dt, friction, cfg) / dt
@@ -260,7 +279,10 @@ def elastoplastic_forces(state: State, nbr, images: Images, a_other, params: Par
     grad_v = velocity_gradient(state, nbr, images, state.v + dt * acc, params, cfg)
     bulk, shear = elastic_moduli(sp.youngs_modulus, sp.poisson_ratio)
     trial = jaumann_update(state.stress, embed3(grad_v), bulk, shear, dt)
-    alpha, k = drucker_prager(sp.friction_angle, sp.cohesion)
+    cohesion = wet_cohesion(
+        state.saturation, sp.cohesion, sp.capillary_cohesion, sp.peak_saturation
+    )
+    alpha, k = drucker_prager(sp.friction_angle, cohesion)
     stress, yielding = return_map(trial, alpha, k)
     stress = jnp.where(sand[:, None, None], stress, 0.0)
     yielding = sand & yielding

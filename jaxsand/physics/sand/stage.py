@@ -248,14 +248,15 @@ def sand_forces(state: State, nbr, images: Images, rho, a_other, params: Params,
 
 
 def plastic_stage(ctx: Context):
-    """The elastoplastic law (``elastoplastic.elastoplastic_forces``): the sand rows of ctx.acc
-    and the sand's stress in ctx.state; skipped without sand."""
+    """The elastoplastic law (``elastoplastic.elastoplastic_forces``, wet where ctx.pore is set
+    by the porous stage): the sand rows of ctx.acc and the sand's stress in ctx.state; skipped
+    without sand."""
     s = ctx.state
     sand = s.kind == SAND
     forces, report = jax.lax.cond(
         jnp.any(sand),
         lambda: elastoplastic.elastoplastic_forces(
-            s, ctx.nbrs.nbr, ctx.images, ctx.acc, ctx.params, ctx.cfg
+            s, ctx.nbrs.nbr, ctx.images, ctx.acc, ctx.params, ctx.cfg, ctx.pore
         ),
         lambda: elastoplastic.no_plastic(s),
     )
