@@ -91,6 +91,11 @@ def _diagnostics(diag: Diagnostics, scene: Scene, cfg, max_clusters: int) -> dic
                                     n_rigid, n_clusters, cluster_rounds the most
                                     label-propagation rounds of a step, and max_n_clusters the
                                     most rigid clusters at the end of any frame)
+    porous                          the porous stage's report (``physics.porous``) with porous
+                                    sand, else None: water held in sand and in water particles
+                                    at the end (kg), drawn in and given out over the run, water
+                                    particles released and emitted, the largest saturation,
+                                    pore fill and diffusion number, the emissions left unplaced
     """
     d = jax.device_get(diag)
     nb, dens, sd, health = d["neighbors"], d["densities"], d["sand"], d["boundaries"]
@@ -110,6 +115,16 @@ def _diagnostics(diag: Diagnostics, scene: Scene, cfg, max_clusters: int) -> dic
         "rebuilds": int(nb.rebuilds),
         "kinetic_energy": float(health.kinetic_energy),
         "sand": sand if has_sand else None,
+        "porous": _porous_summary(d["porous"]) if "porous" in d else None,
+    }
+
+
+def _porous_summary(report) -> dict:
+    """The porous report's fields (``physics.porous.PorousReport``) as numbers, flags left out."""
+    return {
+        f: (int(v) if np.issubdtype(np.asarray(v).dtype, np.integer) else float(v))
+        for f, v in zip(report._fields, report, strict=True)
+        if f != "flags"
     }
 
 

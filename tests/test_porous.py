@@ -271,3 +271,24 @@ def test_the_stage_is_left_out_without_porous_sand(tiny_dict):
     state, nbrs, _ = ro.initialize_jit(sc.state, sc.params, sc.cfg)
     _, _, diag = jax.jit(lambda s, n: ro.advance(s, n, sc.params, sc.cfg, 2))(state, nbrs)
     assert "porous" not in diag
+
+
+def test_a_run_writes_the_absorbed_water_into_its_frames_and_summary(tiny_dict, tmp_path):
+    """The output contract: frames carry absorbed and saturation of the sand, the summary the
+    porous report."""
+    import json
+
+    from jaxsand import simulate
+
+    tiny_dict["sand"] = {"porosity": 0.4, "permeability": 1e-9}
+    tiny_dict["body"][1]["saturation"] = 0.3
+    tiny_dict["output"] = {"formats": ["npz"], "preview": False}
+    tiny_dict["neighbors"] = {"backend": "jax"}
+    simulate(load_scene(tiny_dict), tmp_path / "out", progress=False)
+    last = np.load(sorted((tmp_path / "out" / "frames").glob("frame_*.npz"))[-1])
+    sand = last["kind"] == SAND
+    assert np.all(last["absorbed"][sand] > 0) and np.all(last["absorbed"][~sand] == 0)
+    assert np.all((last["saturation"][sand] > 0) & (last["saturation"][sand] <= 1))
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    porous_summary = summary["diagnostics"]["porous"]
+    assert porous_summary["max_saturation"] <= 1.0 and porous_summary["absorbed"] > 0
