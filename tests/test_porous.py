@@ -213,6 +213,7 @@ def test_water_mass_is_conserved_over_5000_steps_with_absorption_and_emission():
     rep = diags["porous"]
     assert float(jnp.sum(rep.drawn_in)) > 0.05 and float(jnp.sum(rep.given_out)) > 0.02
     rel = abs(_water_total(final) - _water_total(state)) / _water_total(state)
+    print(f"water conserved to {rel:.2g}; largest pore fill {float(jnp.max(rep.max_fill)):.4f}")
     assert rel < 1e-5, rel
     assert float(jnp.sum(jnp.where(final.kind == SAND, final.mass, 0.0))) == sand_mass
     sat = np.asarray(frames.saturation)

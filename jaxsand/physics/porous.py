@@ -421,7 +421,11 @@ def emit(state: State, nbrs, fields: PorousFields, params: Params, cfg: Config):
     grant = allocate(state, request, cfg.porous.max_emit)
     side = ColourSide(fields.vol, sand.astype(excess.dtype))
     inputs = PassInputs(state.x, None, safe_support(state), side, ())
-    grad_c = colour_gradient_pass(inputs, PassLists(nbr), cfg)
+    grad_c = jax.lax.cond(  # the colour pass only in a step that emits
+        jnp.any(request),
+        lambda: colour_gradient_pass(inputs, PassLists(nbr), cfg),
+        lambda: jnp.zeros_like(state.x),
+    )
     norm, pos = safe_norm(jnp.sum(grad_c * grad_c, axis=1))
     outward = -grad_c / jnp.where(pos, norm, 1.0)[:, None]
     parent = jnp.minimum(grant.parent, c - 1)
