@@ -357,7 +357,8 @@ def test_embedded_default_scene_loads():
 
 
 @pytest.mark.parametrize(
-    "name", ["dam_break_2d", "dam_break_3d", "hydrostatic_tank_2d", "sand_bunny"]
+    "name",
+    ["dam_break_2d", "dam_break_3d", "hydrostatic_tank_2d", "sand_bunny", "damp_wall_in_water_2d"],
 )
 def test_examples_load(name):
     s = load_scene(Path(__file__).parents[1] / "examples" / f"{name}.toml")

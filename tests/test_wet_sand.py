@@ -100,3 +100,32 @@ def test_the_interface_drag_conserves_momentum_and_slows_the_relative_motion(bac
     if backend == "numba":
         ref = coupling.drag_acceleration(s, nbr, params, cfg.replace(backend="jax"))
         np.testing.assert_allclose(np.asarray(acc), np.asarray(ref), rtol=1e-4, atol=1e-6)
+
+
+def test_water_around_a_damp_wall_soaks_it_and_it_slumps():
+    """Acceptance (d), second part: the damp wall stands in a pool 8 cm deep on both sides while
+    the sand lets no water in (κ = 1e-13 m²); at κ = 1e-9 m² it drinks the pool, its capillary
+    cohesion goes, and it slumps. One compiled run for both (κ a traced leaf)."""
+    from jaxsand.core.params import with_leaf
+
+    scene = wall_scene(0.05)
+    scene["neighbors"]["wall_capacity"] = 400
+    scene["body"] += [
+        {"material": "water", "shape": "box", "lower": [0.0, 0.0], "upper": [0.13, 0.08]},
+        {"material": "water", "shape": "box", "lower": [0.17, 0.0], "upper": [0.3, 0.08]},
+    ]
+    sc = load_scene(scene)
+    out = {}
+    for kappa in (1e-13, 1e-9):
+        params = with_leaf(sc.params, "sand.permeability", kappa)
+        state, nbrs, _ = ro.initialize_jit(sc.state, params, sc.cfg)
+        final, _, diag = ro.advance_jit(state, nbrs, params, sc.cfg, sc.steps_per_frame * 4)
+        check(diag, sc.cfg)
+        sand = np.asarray(final.kind) == SAND
+        z = np.sort(np.asarray(final.x)[sand][:, 1])
+        out[kappa] = (float(np.mean(z[-4:]) + 0.5 * DX) / HEIGHT,
+                      float(np.mean(np.asarray(final.saturation)[sand])))  # fmt: skip
+    print(out)
+    (top_tight, s_tight), (top_wet, s_wet) = out[1e-13], out[1e-9]
+    assert s_tight < 0.1 and top_tight > 0.97
+    assert s_wet > 0.5 and top_wet < 0.85
