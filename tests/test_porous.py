@@ -293,3 +293,43 @@ def test_a_run_writes_the_absorbed_water_into_its_frames_and_summary(tiny_dict, 
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     porous_summary = summary["diagnostics"]["porous"]
     assert porous_summary["max_saturation"] <= 1.0 and porous_summary["absorbed"] > 0
+
+
+def test_a_3d_scene_on_the_compiled_loops_absorbs_and_conserves_water():
+    """The stage in 3D (gravity along −z) and on the "numba" backend end to end: a pool beside a
+    damp bed, 300 steps: water drawn in, conserved to 1e-6, saturation in [0, 1]."""
+    scene = {
+        "domain": {
+            "dim": 3,
+            "lower": [0.0, 0.0, 0.0],
+            "upper": [0.16, 0.08, 0.1],
+            "spacing": 0.01,
+        },  # fmt: skip
+        "time": {"duration": 0.1, "frame_every": 0.01},
+        "sand": {"porosity": 0.4, "permeability": 1e-9, "cohesion": 300.0},
+        "neighbors": {"backend": "numba"},
+        "body": [
+            {
+                "material": "water",
+                "shape": "box",
+                "lower": [0.0, 0.0, 0.0],
+                "upper": [0.06, 0.08, 0.04],
+            },  # fmt: skip
+            {
+                "material": "sand",
+                "shape": "box",
+                "lower": [0.06, 0.0, 0.0],
+                "upper": [0.16, 0.08, 0.05],
+                "saturation": 0.2,
+            },  # fmt: skip
+        ],
+    }
+    sc = load_scene(scene)
+    state, nbrs, _ = ro.initialize_jit(sc.state, sc.params, sc.cfg)
+    final, _, diag = ro.advance_jit(state, nbrs, sc.params, sc.cfg, 300)
+    check(diag, sc.cfg)
+    assert float(diag["porous"].drawn_in) > 0.01
+    rel = abs(_water_total(final) - _water_total(state)) / _water_total(state)
+    assert rel < 1e-6, rel
+    sat = np.asarray(final.saturation)
+    assert sat.min() >= 0.0 and sat.max() <= 1.0 and not np.any(np.isnan(np.asarray(final.x)))
