@@ -393,8 +393,7 @@ def hand_over(state: State, nbr, capacity, params: Params, cfg: Config):
     headed = light & (jnp.take_along_axis(cand, k[:, None], axis=1)[:, 0] > 0)
     target = jnp.where(headed, best, c)
     load = jnp.zeros(c + 1, state.mass.dtype).at[target].add(jnp.where(headed, state.mass, 0.0))
-    fits = jax.lax.stop_gradient(load[:c] <= pad(room, -1.0)[:c])
-    ok = headed & pad(fits, False)[target]
+    ok = headed & pad(load[:c] <= room, False)[target]
     absorbed = state.absorbed.at[jnp.where(ok, best, c)].add(
         jnp.where(ok, state.mass, 0.0), mode="drop"
     )
@@ -417,7 +416,6 @@ def emit(state: State, nbrs, fields: PorousFields, params: Params, cfg: Config):
     excess = jnp.where(sand, state.absorbed - fields.capacity, 0.0)
     wet_near = jnp.any(pad(water, False)[nbr], axis=1)
     request = fields.surface & ~wet_near & (excess > cfg.porous.emit_fraction * m_ref)
-    request = jax.lax.stop_gradient(request)
     grant = allocate(state, request, cfg.porous.max_emit)
     side = ColourSide(fields.vol, sand.astype(excess.dtype))
     inputs = PassInputs(state.x, None, safe_support(state), side, ())
