@@ -370,6 +370,8 @@ def test_embedded_default_scene_loads():
         "dam_break_sand_bed_2d",
         "sand_on_ramp_2d",
         "sand_column_collapse_2d",
+        "sand_column_fit_2d",
+        "damp_wall_in_water_2d",
     ],
 )
 def test_examples_load(name):
