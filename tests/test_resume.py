@@ -16,12 +16,13 @@ import threading
 import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from jaxsand import cli, driver, load_scene
-from jaxsand.io import CHECKPOINT, FrameWriter, load_frame
+from jaxsand.io import CHECKPOINT, FrameWriter, load_frame, load_frames
 
 JAXSAND = str(Path(sys.executable).with_name("jaxsand"))
 FRAMES = 8
@@ -70,7 +71,8 @@ def _same_frames(a: dict, b: dict) -> bool:
 
 def test_a_killed_run_resumes_to_the_frames_of_an_uninterrupted_one_bit_for_bit(column, tmp_path):
     """`jaxsand run` is killed (SIGKILL) once frame 3 is on disk, then continued with --resume:
-    every frame equals that of a run that was never stopped, and no finished frame is lost."""
+    every frame equals that of a `jaxsand run` that was never stopped, and no finished frame is
+    lost. Every run is a fresh process of the command, as a user runs it."""
     out = tmp_path / "killed"
     proc = subprocess.Popen(
         [JAXSAND, "run", "-q", str(column), "-o", str(out)],
@@ -88,13 +90,16 @@ def test_a_killed_run_resumes_to_the_frames_of_an_uninterrupted_one_bit_for_bit(
 
     killer = threading.Thread(target=kill_after_frame_3)
     killer.start()
-    # meanwhile, the uninterrupted run, here (the same machine, the same compiled code)
-    reference = driver.simulate(load_scene(column), tmp_path / "reference", progress=False)
+    # meanwhile, the uninterrupted run (the same machine, the same compiled code)
+    whole = [JAXSAND, "run", "-q", str(column), "-o", str(tmp_path / "reference")]
+    assert subprocess.run(whole, capture_output=True, timeout=600).returncode == 0
+    reference = SimpleNamespace(frames=load_frames(tmp_path / "reference"))
     killer.join()
     assert proc.wait() == -signal.SIGKILL
     assert 4 <= len(on_disk) < FRAMES + 1, sorted(on_disk)
 
-    assert cli.main(["run", "-q", str(column), "-o", str(out), "--resume"]) == 0
+    again = [JAXSAND, "run", "-q", str(column), "-o", str(out), "--resume"]
+    assert subprocess.run(again, capture_output=True, timeout=600).returncode == 0
 
     frames = sorted((out / "frames").glob("frame_*.npz"))
     assert [p.name for p in frames] == [f"frame_{k:05d}.npz" for k in range(FRAMES + 1)]
