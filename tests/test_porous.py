@@ -17,7 +17,7 @@ from jaxsand.core.context import Context
 from jaxsand.core.errors import SimulationError, check
 from jaxsand.core.params import NeighborConfig, PorousConfig, make_params
 from jaxsand.core.state import FREE, SAND, WATER
-from jaxsand.physics import porous
+from jaxsand.physics import pores, porous
 from jaxsand.scene import SceneError
 from jaxsand.sph import neighbors
 
@@ -85,7 +85,7 @@ def test_the_exchange_conserves_water_and_keeps_saturation_in_bounds(backend):
         assert moved > 1e-3 * float(jnp.sum(s.absorbed))
         np.testing.assert_allclose(_water_total(s._replace(absorbed=ex.absorbed, mass=ex.mass)),
                                    _water_total(s), rtol=2e-7)  # fmt: skip
-        fill = porous.pore_fill(ex.absorbed, fields.capacity)
+        fill = pores.pore_fill(ex.absorbed, fields.capacity)
         assert float(jnp.min(jnp.where(sand, fill, 0.0))) >= -1e-6
         assert float(jnp.max(jnp.where(sand, fill, 0.0))) <= 1.0 + 1e-6
         assert float(jnp.min(jnp.where(water, ex.mass, 1.0))) >= 0.0

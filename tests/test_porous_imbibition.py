@@ -1,9 +1,9 @@
-"""Horizontal imbibition (../shared/validation REFERENCES.md §6, acceptance b): a dry sand strip on
-the floor drinks from a pool at its end. With Ψ = k_c (1 − s) the porous stage is linear
-diffusion of saturation, φ ∂s/∂t = (κ k_c/μ) ∂²s/∂x², whose solution from a wetted face at s0 is
-s = s0 erfc(x/(2√(Dt))): the wetted length and the cumulative infiltration grow as √t, the front
-at s0/2 sits at x_f = 2 erfc⁻¹(1/2) √(Dt), and D = κ k_c/(μ φ) times the SPH Laplacian's factor
-for a strip a few particles thick (``strip_law``; docs/model_notes.md derives it)."""
+"""Horizontal imbibition (REFERENCES.md §6 of the validation references; acceptance b): a dry sand
+strip on the floor drinks from a pool at its end. With Ψ = k_c (1 − s) the porous stage is linear
+diffusion of saturation, φ ∂s/∂t = (κ k_c/μ) ∂²s/∂x², whose solution from a wetted face at s0 is s =
+s0 erfc(x/(2√(Dt))): the wetted length and the cumulative infiltration grow as √t, the front at s0/2
+sits at x_f = 2 erfc⁻¹(1/2) √(Dt), and D = κ k_c/(μ φ) times the SPH Laplacian's factor for a strip
+a few particles thick (``strip_law``; docs/model_notes.md derives it)."""
 
 from __future__ import annotations
 

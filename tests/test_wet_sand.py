@@ -14,7 +14,7 @@ from jaxsand import rollout as ro
 from jaxsand.core.errors import check
 from jaxsand.core.params import make_params
 from jaxsand.core.state import SAND, WATER
-from jaxsand.physics import coupling, porous
+from jaxsand.physics import coupling, pores
 
 WIDTH, HEIGHT, DX = 0.04, 0.12, 0.01
 C_CAP = 1000.0  # Pa; Rankine: H_c = 4 c tan(60°)/(ρ g) = 0.44 m at the peak, 0 dry
@@ -71,7 +71,7 @@ def test_a_damp_wall_stands_where_dry_and_soaked_walls_slump(heights):
 
 def test_wet_cohesion_peaks_at_low_saturation():
     s = jnp.linspace(0.0, 1.0, 201)
-    c = porous.wet_cohesion(s, 10.0, C_CAP, 0.05)
+    c = pores.wet_cohesion(s, 10.0, C_CAP, 0.05)
     assert float(c[0]) == 10.0 and float(s[jnp.argmax(c)]) == pytest.approx(0.05, abs=0.005)
     assert float(jnp.max(c)) == pytest.approx(10.0 + C_CAP, rel=1e-4)
     assert float(c[-1]) - 10.0 < 1e-5 * C_CAP

@@ -33,7 +33,7 @@ from ...core.state import SAND, State
 from ...sph.operators import correction_matrix, divergence_weight, gradient_pair, gradient_sums
 from ...sph.pairs import geometric_sum, image_geometric_sum
 from ...sph.tensor import safe_norm, trace
-from ..porous import effective_stress_total, wet_cohesion, wet_density
+from ..pores import effective_stress_total, wet_cohesion, wet_density
 from ..water import artificial_viscosity_acceleration, inverse_r2
 
 
@@ -164,7 +164,7 @@ def stress_acceleration(state: State, nbr, images: Images, stress, params: Param
     mirrored velocity R v_j. Each pair force is antisymmetric: momentum is conserved.
     stress [C, 3, 3] -> StressTerms.
 
-    Wet sand (thesis eq. 31, ``porous.wet_density``): a particle carries its absorbed water,
+    Wet sand (thesis eq. 31, ``pores.wet_density``): a particle carries its absorbed water,
     mass m + m_f and density ρ_s0 + m_f/V with V = m/ρ_s0 (ρ_s0 and m when dry)."""
     d, up = cfg.dim, cfg.dim - 1
     sand = state.kind == SAND
@@ -263,7 +263,7 @@ def elastoplastic_forces(
     stress σ', the momentum balance divides the total stress σ' − β p I with the pore pressure
     pore [C] (eq. 32; None without porous flow), the masses and densities carry the absorbed
     water (eq. 31, ``stress_acceleration``), and the cone's cohesion is the saturation's,
-    c(s) = c_dry + c_cap (s/s_p) e^(1 − s/s_p) (``porous.wet_cohesion``)."""
+    c(s) = c_dry + c_cap (s/s_p) e^(1 − s/s_p) (``pores.wet_cohesion``)."""
     dt = cfg.dt
     sand = state.kind == SAND
     sp = params.sand
