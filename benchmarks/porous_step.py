@@ -1,9 +1,9 @@
 """Porous step benchmark: the cost of the porous stage (thesis 3.4–3.5) in a mixed scene, the same
 scene with its sand porous and not.
 
-Scene (3D by default): box 0.9 × 0.3 × 0.4 m, a water column 0.3 × 0.3 × 0.3 m against the x = 0
-wall and a damp sand bed (saturation 0.1) 0.6 × 0.3 × 0.1 m beside it, ``--spacing`` 0.01 m
-(~27,000 water and ~18,000 sand particles; the thesis's mixed scene has 23,000 and 11,000). For
+Scene (3D by default): box 0.9 × 0.3 × 0.4 m, a water column 0.3 × 0.3 × 0.26 m against the x = 0
+wall and a damp sand bed (saturation 0.1) 0.6 × 0.3 × 0.06 m beside it, ``--spacing`` 0.01 m
+(23,400 water and 10,800 sand particles: the thesis's mixed scene has 23,000 and 11,000). For
 each of porous on and off: compile, run ``--warmup`` steps, then time ``--chunks`` chunks of
 ``--chunk`` steps and print the median ms per step.
 
@@ -26,9 +26,9 @@ from jaxsand.core.state import SAND, WATER
 
 def mixed_scene(dim: int, spacing: float, backend: str, porous: bool) -> dict:
     box = [0.9, 0.3, 0.4] if dim == 3 else [0.9, 0.4]
-    column = [0.3, 0.3, 0.3] if dim == 3 else [0.3, 0.3]
+    column = [0.3, 0.3, 0.26] if dim == 3 else [0.3, 0.26]
     bed_lo = [0.3, 0.0, 0.0] if dim == 3 else [0.3, 0.0]
-    bed_hi = [0.9, 0.3, 0.1] if dim == 3 else [0.9, 0.1]
+    bed_hi = [0.9, 0.3, 0.06] if dim == 3 else [0.9, 0.06]
     sand = {"cohesion": 200.0}
     bed = {"material": "sand", "shape": "box", "lower": bed_lo, "upper": bed_hi}
     if porous:

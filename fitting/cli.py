@@ -5,12 +5,13 @@
     jaxsand sweep SCENE.toml --grid friction_angle=25:40:4 --grid cohesion=0:500:4 [-o SWEEP]
 
 ``fit`` starts from the scene file's values (or ``--init``), compares the height profile of each
-material at every target time (a ``jaxsand run`` output folder or a CSV of measured profiles,
-``fitting.targets``) and writes FIT/result.json ``{"params", "std", "loss", ...}`` in the scene
-file's units, FIT/loss.png and FIT/profiles.png. ``sweep`` runs the scene once per set of its
-grid in vmapped batches and writes SWEEP/sweep.csv (one row per set: the parameters, the runout,
-the centroid and the final height of the sand, or of the water in a scene without sand) and
-SWEEP/heatmap.png. Bad input exits with status 1 and a one-line message.
+material (and of the water porous sand holds) at every target time (a ``jaxsand run`` output
+folder or a CSV of measured profiles, ``fitting.targets``) and writes FIT/result.json
+``{"params", "std", "loss", ...}`` in the scene file's units, FIT/loss.png and
+FIT/profiles.png. ``sweep`` runs the scene once per set of its grid in vmapped batches and writes
+SWEEP/sweep.csv (one row per set: the parameters, the runout, the centroid and the final height
+of the sand, or of the water in a scene without sand) and SWEEP/heatmap.png. Bad input exits
+with status 1 and a one-line message.
 """
 
 from __future__ import annotations
@@ -50,7 +51,9 @@ def _add_commands(sub) -> None:
     fit = sub.add_parser("fit", help="fit material parameters of a scene to target profiles")
     fit.add_argument("scene", help="scene TOML file (2D)")
     fit.add_argument("--target", required=True, help="a jaxsand run folder or a profiles CSV")
-    fit.add_argument("--params", required=True, help="e.g. friction_angle,cohesion")
+    fit.add_argument(
+        "--params", required=True, help="e.g. friction_angle,cohesion (and permeability)"
+    )
     fit.add_argument(
         "--init",
         action="append",
@@ -220,6 +223,7 @@ def sweep_command(args: argparse.Namespace) -> int:
         if len(axes) != len(args.grid):
             raise ValueError("a parameter is given two --grid ranges")
         parameters = fp.lookup(list(axes))
+        fp.check_scene(parameters, scene)
         for p in parameters:
             lo, hi = float(axes[p.name].min()), float(axes[p.name].max())
             if p.name == "friction_angle" and not 0.0 < lo <= hi < 90.0:

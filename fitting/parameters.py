@@ -61,14 +61,15 @@ class Bounded(NamedTuple):
 
 class Parameter(NamedTuple):
     """A fittable parameter: its scene-file ``name`` and ``unit``, its Params ``path``, the
-    factor from the scene's unit to the leaf's (``to_leaf``: π/180 for degrees) and its
-    ``transform``."""
+    factor from the scene's unit to the leaf's (``to_leaf``: π/180 for degrees), its
+    ``transform``, and whether it acts only in ``porous`` sand."""
 
     name: str
     path: str
     unit: str
     to_leaf: float
     transform: Log | Bounded
+    porous: bool = False
 
     def value(self, params: Params) -> float:
         """The parameter's value in ``params``, in the scene file's unit."""
@@ -84,6 +85,9 @@ PARAMETERS = {
         "friction_angle", "sand.friction_angle", "deg", math.pi / 180.0, Bounded(5.0, 60.0)
     ),
     "cohesion": Parameter("cohesion", "sand.cohesion", "Pa", 1.0, Log(100.0)),
+    "permeability": Parameter(
+        "permeability", "sand.permeability", "m²", 1.0, Log(1.0e-10), porous=True
+    ),
 }
 
 
@@ -100,6 +104,17 @@ def lookup(names) -> tuple[Parameter, ...]:
     if len(set(names)) != len(names):
         raise ValueError(f"a parameter is named twice in {list(names)}")
     return tuple(PARAMETERS[n] for n in names)
+
+
+def check_scene(parameters, scene) -> None:
+    """A ValueError that says what to set when one of ``parameters`` does not act in ``scene``
+    (permeability in a scene whose sand is not porous)."""
+    for p in parameters:
+        if p.porous and not scene.cfg.porous.enabled:
+            raise ValueError(
+                f"{p.name} acts only in porous sand, and the scene's sand is not porous; set "
+                "[sand] porosity (e.g. 0.4) in the scene file"
+            )
 
 
 def apply(params: Params, parameters, values) -> Params:

@@ -1,7 +1,8 @@
 """A fit's problem: a scene, the parameters to learn and a target, as a residual function.
 
 The residuals are the differences of the simulated and the target height profiles of each
-material at each target time over the floor points, in units of the scene's initial height
+material at each target time over the floor points (sand, water, and the water the sand has
+absorbed: ``fitting.targets.MATERIALS``), in units of the scene's initial height
 (``Problem.scale``): r(θ) [M·F·B]; the loss is their mean square. The simulation runs the scene
 from its initial state on the JAX backend end to end (``fitting.runs.frames``: value and
 gradient from the same arithmetic) to the last target time, saving a Frame at every frame time
@@ -25,10 +26,9 @@ from jaxsand.driver import more_wall_rows
 from jaxsand.physics.water import IMAGE_OVERFLOW
 from jaxsand.scene import Scene
 
-from .parameters import Parameter, apply
-from .profiles import height_profile
+from .parameters import Parameter, apply, check_scene
 from .runs import frames
-from .targets import KINDS, Target, floor_bins
+from .targets import MATERIALS, Target, floor_bins, material_profile
 
 SMOOTHING = 2.0  # the profiles' Gaussian width in initial spacings (fitting.profiles)
 
@@ -36,8 +36,8 @@ SMOOTHING = 2.0  # the profiles' Gaussian width in initial spacings (fitting.pro
 class Problem(NamedTuple):
     """What ``residuals`` needs: the ``scene``, the ``parameters`` [P] to learn, the ``target``,
     the ``n_steps`` to its last time with a Frame every ``save_every`` steps, the rollout frames
-    ``picked`` [F] that the target times are, the materials' kinds [M] and densities [M], and
-    the profiles' ``scale`` [m]."""
+    ``picked`` [F] that the target times are, the materials' rest ``densities`` {name: kg/m³},
+    and the profiles' ``scale`` [m]."""
 
     scene: Scene
     parameters: tuple[Parameter, ...]
@@ -45,8 +45,7 @@ class Problem(NamedTuple):
     n_steps: int
     save_every: int
     picked: tuple[int, ...]
-    kinds: tuple[int, ...]
-    densities: tuple[float, ...]
+    densities: dict[str, float]
     scale: float
 
     @property
@@ -76,32 +75,45 @@ def densities_of(scene: Scene) -> dict[str, float]:
     return {"water": float(scene.params.water.density), "sand": float(scene.params.sand.density)}
 
 
+def frame_numbers(scene: Scene, times) -> np.ndarray:
+    """The frame numbers k ≥ 1 [F] of ``times`` [F] (s) in a run of ``scene`` (t = k ·
+    frame_every); a time that is not a frame time is a ValueError that says what to set."""
+    times = np.asarray(times, float)
+    k = np.round(times / scene.frame_every).astype(int)
+    off = np.abs(k * scene.frame_every - times) > 1e-6 + 1e-3 * scene.cfg.dt
+    if np.any(off) or np.any(k < 1):
+        bad = [float(t) for t, o, kk in zip(times, off, k, strict=True) if o or kk < 1]
+        raise ValueError(
+            f"target times {bad} s are not frame times of the scene (every "
+            f"{scene.frame_every:g} s from {scene.frame_every:g} s); set [time] frame_every so "
+            "that every target time is a multiple of it"
+        )
+    return k
+
+
 def make_problem(scene: Scene, parameters, target: Target) -> Problem:
     """The Problem of fitting ``parameters`` of ``scene`` to ``target``. A target with another
     material than the scene's or a time that is not a frame time of the scene is a ValueError
     that says so."""
     if scene.cfg.dim != 2:
         raise ValueError("a fit compares height profiles along the floor of a 2D scene (dim = 2)")
+    check_scene(parameters, scene)
     kinds = np.asarray(scene.state.kind)
-    present = {m for m, k in KINDS.items() if np.any(kinds == k)}
+    present = {m for m, spec in MATERIALS.items() if np.any(kinds == spec.kind)}
+    if "absorbed" in target.materials and not scene.cfg.porous.enabled:
+        raise ValueError(
+            "the target has a profile of absorbed water, but the scene's sand is not porous; "
+            "set [sand] porosity (e.g. 0.4) and permeability"
+        )
     if set(target.materials) - present:
         raise ValueError(
             f"the target has profiles of {list(target.materials)}, but the scene holds "
             f"{sorted(present)}; fit a scene with the same materials"
         )
-    k = np.round(np.asarray(target.times) / scene.frame_every).astype(int)
-    off = np.abs(k * scene.frame_every - target.times) > 1e-6 + 1e-3 * scene.cfg.dt
-    if np.any(off) or np.any(k < 1):
-        bad = [float(t) for t, o, kk in zip(target.times, off, k, strict=True) if o or kk < 1]
-        raise ValueError(
-            f"target times {bad} s are not frame times of the scene (every "
-            f"{scene.frame_every:g} s from {scene.frame_every:g} s); set [time] frame_every so "
-            "that every target time is a multiple of it"
-        )
+    k = frame_numbers(scene, target.times)
     up = scene.cfg.dim - 1
     x = np.asarray(scene.state.x)[kinds != 0]
     scale = float(x[:, up].max() - scene.cfg.lower[up] + 0.5 * scene.cfg.spacing)
-    dens = densities_of(scene)
     return Problem(
         scene=scene,
         parameters=tuple(parameters),
@@ -109,8 +121,7 @@ def make_problem(scene: Scene, parameters, target: Target) -> Problem:
         n_steps=int(k.max()) * scene.steps_per_frame,
         save_every=scene.steps_per_frame,
         picked=tuple(int(i) - 1 for i in k),
-        kinds=tuple(KINDS[m] for m in target.materials),
-        densities=tuple(dens[m] for m in target.materials),
+        densities=densities_of(scene),
         scale=scale,
     )
 
@@ -141,16 +152,13 @@ def checked(problem: Problem, values, margin: float = 1.5) -> Problem:
 def simulated_profiles(problem: Problem, params: Params) -> jnp.ndarray:
     """The height profiles [M, F, B] of the run with ``params`` at the target's times."""
     fr = frames(problem.scene, params, problem.n_steps, problem.save_every)
-    picked = jnp.asarray(problem.picked)
-    x, kind, mass = fr.x[picked], fr.kind[picked], fr.mass[picked]
+    picked = jax.tree.map(lambda a: a[jnp.asarray(problem.picked)], fr)
     bins = jnp.asarray(problem.target.bins, jnp.float32)
-    w = problem.target.width
+    w, dens = problem.target.width, problem.densities
     return jnp.stack(
         [
-            jax.vmap(lambda a, b, c, k=k, r=r: height_profile(a, b, c, k, r, bins, w))(
-                x, kind, mass
-            )
-            for k, r in zip(problem.kinds, problem.densities, strict=True)
+            jax.vmap(lambda f, m=m: material_profile(f, m, dens, bins, w))(picked)
+            for m in problem.target.materials
         ]
     )
 
@@ -168,3 +176,20 @@ def loss(problem: Problem, values) -> jnp.ndarray:
     """The fit's loss: the mean square of ``residuals``."""
     r = residuals(problem, values)
     return jnp.mean(r * r)
+
+
+def series_residuals(scene: Scene, parameters, observable, times, target, scale: float = 1.0):
+    """values [P] -> r [F]: ``observable`` (a function of a Frame, e.g. a wetting depth or the
+    absorbed fraction of ``fitting.profiles``) in the run of ``scene`` with ``parameters`` at
+    ``values`` (scene units) at the frame times ``times`` [F] (s), minus ``target`` [F], over
+    ``scale`` (the target's units: the residuals come out dimensionless). For ``calibrate``."""
+    k = frame_numbers(scene, times)
+    n_steps, save = int(k.max()) * scene.steps_per_frame, scene.steps_per_frame
+    target = jnp.asarray(target, jnp.float32)
+
+    def fn(values):
+        fr = frames(scene, apply(scene.params, parameters, values), n_steps, save)
+        picked = jax.tree.map(lambda a: a[jnp.asarray(k - 1)], fr)
+        return (jax.vmap(observable)(picked) - target) / scale
+
+    return fn

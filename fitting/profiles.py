@@ -18,6 +18,8 @@ import math
 import jax
 import jax.numpy as jnp
 
+from jaxsand.core.state import SAND, WATER
+
 
 def height_profile(x, kind, mass, material: int, density, bins, width) -> jnp.ndarray:
     """h(x_b): the thickness [m] of the deposit of ``material`` over the points ``bins`` [B] of
@@ -48,3 +50,26 @@ def profile_loss(profiles, target, scale) -> jnp.ndarray:
     """The mean squared difference of height profiles [F, B] against target [F, B], over frames
     and points, in units of ``scale`` [m] squared (e.g. the initial height): dimensionless."""
     return jnp.mean(((profiles - target) / scale) ** 2)
+
+
+def absorbed_fraction(kind, mass, absorbed) -> jnp.ndarray:
+    """The share of the scene's water held in the pores of its sand (thesis 3.4, fig. 3.7):
+    Σ_sand m_f / (Σ_sand m_f + Σ_water m), dimensionless, from kind [C], mass [C] and the
+    absorbed mass absorbed [C]."""
+    held = jnp.sum(jnp.where(kind == SAND, absorbed, 0.0))
+    free = jnp.sum(jnp.where(kind == WATER, mass, 0.0))
+    return held / (held + free)
+
+
+def wetting_depth(x, kind, absorbed, face, axis: int = 0, direction: float = 1.0) -> jnp.ndarray:
+    """How far the absorbed water has gone into the sand from its wetted face: the centroid of
+    the held water, Σ m_f (x_a − face)·direction / Σ m_f [m], along ``axis`` (0: horizontal,
+    d − 1: up) from the plane x_a = ``face`` [m], ``direction`` +1 into larger x_a, −1 into
+    smaller (downward infiltration from a top face: axis d − 1, direction −1). A smooth measure
+    of the wetting front: for a front s0 erfc(ξ/2√(Dt)) it is √(πDt)/2 ≈ 0.89 √(Dt), close to
+    where s falls to s0/2 (0.95 √(Dt)), and grows as √t as the front does. x [C, d],
+    kind [C], absorbed [C]; 0 while the sand holds no water."""
+    held = jnp.where(kind == SAND, absorbed, 0.0)
+    total = jnp.sum(held)
+    depth = jnp.sum(held * (x[:, axis] - face) * direction)
+    return jnp.where(total > 0.0, depth / jnp.where(total > 0.0, total, 1.0), 0.0)

@@ -1,6 +1,12 @@
 """Targets of a fit: height profiles h(x, t) of each material at chosen times, from the frames of
 a ``jaxsand run`` output folder or from a CSV file of measured profiles.
 
+The materials of a profile (``MATERIALS``): ``sand`` and ``water``, the thickness of each
+material's deposit, and ``absorbed``, the thickness of the water held in the pores of porous sand
+(its absorbed mass over the water's density: the height the held water would stand at if it were
+squeezed out onto the floor there). The absorbed profile is how a fit sees the wetting front and
+the water drawn in over time, and so the permeability.
+
 CSV format (one row per point of a profile; a header line names the columns, in any order):
 
     t,material,x,h
@@ -8,10 +14,11 @@ CSV format (one row per point of a profile; a header line names the columns, in 
     0.1,sand,0.0075,0.0987
     ...
 
-t the time after release [s], material ``sand`` or ``water``, x the position along the floor
-[m] from the domain's lower end, h the height of the deposit's surface above the floor there
-[m] (0 where there is none). The points of one (t, material) may be unevenly spaced; they
-should reach past the deposit's toe, so that the profile ends at h = 0. Lines starting with
+t the time after release [s], material ``sand``, ``water`` or ``absorbed``, x the position along
+the floor [m] from the domain's lower end, h the height of the deposit's surface above the floor
+there [m] (0 where there is none; for ``absorbed``, the held water's volume per floor length).
+The points of one (t, material) may be unevenly spaced; they should reach past the deposit's
+toe, so that the profile ends at h = 0. Lines starting with
 ``#`` are comments (the source of the data belongs there).
 
 A target is compared in the fit's own smoothing (``fitting.profiles.height_profile``, a
@@ -34,7 +41,42 @@ from jaxsand.io import load_frames
 
 from .profiles import height_profile
 
-KINDS = {"water": WATER, "sand": SAND}
+
+class Material(NamedTuple):
+    """What a profile of one material weighs: the particles of ``kind``, each with its Frame
+    field ``field`` (``mass`` or ``absorbed``) over the rest density of ``density`` (a material
+    name of ``densities_of``)."""
+
+    kind: int
+    field: str
+    density: str
+
+
+MATERIALS = {
+    "water": Material(WATER, "mass", "water"),
+    "sand": Material(SAND, "mass", "sand"),
+    "absorbed": Material(SAND, "absorbed", "water"),
+}
+
+
+def material_profile(frame, material: str, densities: dict[str, float], bins, width):
+    """The height profile [B] of ``material`` (a name of ``MATERIALS``) in ``frame`` (a Frame or
+    a mapping with its fields x, kind, mass, absorbed) over ``bins`` smoothed over ``width``."""
+    m = MATERIALS[material]
+    field = frame[m.field] if isinstance(frame, dict) else getattr(frame, m.field)
+    x, kind = (frame["x"], frame["kind"]) if isinstance(frame, dict) else (frame.x, frame.kind)
+    return height_profile(x, kind, field, m.kind, densities[m.density], bins, width)
+
+
+def materials_in(kind: np.ndarray, absorbed: np.ndarray) -> tuple[str, ...]:
+    """The materials of ``MATERIALS`` present in frames of kinds ``kind`` [..., C] and absorbed
+    masses ``absorbed`` [..., C] (``absorbed`` where any sand holds water)."""
+    held = bool(np.any(np.where(kind == SAND, absorbed, 0.0) > 0.0))
+    return tuple(
+        name
+        for name, m in MATERIALS.items()
+        if np.any(kind == m.kind) and (m.field == "mass" or held)
+    )
 
 
 class Target(NamedTuple):
@@ -60,8 +102,9 @@ def from_run(
     out_dir: str | Path, bins: np.ndarray, width: float, densities: dict[str, float], times=None
 ) -> Target:
     """The height profiles of every material present in the frames of the run in ``out_dir``
-    (at ``times`` [s], default every frame after the first), over ``bins`` smoothed over
-    ``width``; a particle's volume is its mass over the material's density in ``densities``."""
+    (``materials_in``: absorbed water too, where the sand holds any) at ``times`` [s] (default
+    every frame after the first), over ``bins`` smoothed over ``width``; a particle's volume is
+    its mass over the material's density in ``densities``."""
     frames = load_frames(out_dir)
     if not frames:
         raise ValueError(f"{out_dir} holds no frames (frames/*.npz or vtk/*.vtu) of a run")
@@ -75,22 +118,16 @@ def from_run(
             if abs(t_all[k] - t) > 1e-6 * max(1.0, t):
                 raise ValueError(f"{out_dir} has no frame at t = {t:g} s (frames at {t_all})")
             picked.append(k)
-    kinds = np.unique(np.concatenate([f["kind"] for f in frames]))
-    materials = tuple(m for m, k in KINDS.items() if k in kinds)
+    materials = materials_in(
+        np.concatenate([frames[k]["kind"] for k in picked]),
+        np.concatenate([frames[k]["absorbed"] for k in picked]),
+    )
     profiles = np.stack(
         [
-            [
-                np.asarray(
-                    height_profile(
-                        frames[k]["x"], frames[k]["kind"], frames[k]["mass"], KINDS[m],
-                        densities[m], bins, width,
-                    )
-                )
-                for k in picked
-            ]
+            [np.asarray(material_profile(frames[k], m, densities, bins, width)) for k in picked]
             for m in materials
         ]
-    )  # fmt: skip
+    )
     return Target(materials, t_all[picked], np.asarray(bins), profiles, width, str(out_dir))
 
 
@@ -118,8 +155,8 @@ def read_csv(path: str | Path) -> dict[tuple[float, str], tuple[np.ndarray, np.n
         raise ValueError(f"{path}: a target CSV needs the columns {sorted(need)} in a header line")
     out: dict[tuple[float, str], list] = {}
     for n, row in enumerate(rows, start=2):
-        if row["material"] not in KINDS:
-            raise ValueError(f"{path}, row {n}: material must be one of {list(KINDS)}")
+        if row["material"] not in MATERIALS:
+            raise ValueError(f"{path}, row {n}: material must be one of {list(MATERIALS)}")
         try:
             t, x, h = float(row["t"]), float(row["x"]), float(row["h"])
         except ValueError:
@@ -139,7 +176,7 @@ def from_csv(path: str | Path, bins: np.ndarray, width: float) -> Target:
             f"scene's domain [{bins[0]:g}, {bins[-1]:g}] m"
         )
     times = np.array(sorted({t for t, _ in data}))
-    materials = tuple(m for m in KINDS if any(mm == m for _, mm in data))
+    materials = tuple(m for m in MATERIALS if any(mm == m for _, mm in data))
     missing = [(t, m) for t in times for m in materials if (t, m) not in data]
     if missing:
         raise ValueError(f"{path}: no profile for (t, material) {missing}")

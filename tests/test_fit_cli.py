@@ -59,6 +59,9 @@ def files(tmp_path_factory):
     water.write_text("t,material,x,h\n0.05,water,0.0,0.04\n0.05,water,0.1,0.0\n")
     late = root / "late.csv"
     late.write_text("t,material,x,h\n0.07,sand,0.0,0.04\n0.07,sand,0.1,0.0\n")
+    held = root / "absorbed.csv"
+    held.write_text("t,material,x,h\n0.05,sand,0.0,0.04\n0.05,sand,0.06,0\n"
+                    "0.05,absorbed,0.0,0.001\n0.05,absorbed,0.06,0\n")  # fmt: skip
     columns = root / "columns.csv"
     columns.write_text("time,what,x\n0.05,sand,0.0\n")
     wide = root / "wide.csv"
@@ -73,7 +76,8 @@ def files(tmp_path_factory):
     )
     return {
         "scene": scene, "target": root / "target", "csv": good, "water": water, "late": late,
-        "columns": columns, "wide": wide, "three": three, "missing": root / "none.csv",
+        "columns": columns, "wide": wide, "absorbed": held, "three": three,
+        "missing": root / "none.csv",
     }  # fmt: skip
 
 
@@ -123,6 +127,9 @@ BAD = [
     (["fit", "{scene}", "--target", "{missing}", "--params", "cohesion"], "neither"),
     (["fit", "{scene}", "--target", "{water}", "--params", "cohesion"], "same materials"),
     (["fit", "{scene}", "--target", "{late}", "--params", "cohesion"], "not frame times"),
+    (["fit", "{scene}", "--target", "{absorbed}", "--params", "cohesion"], "not porous"),
+    (["fit", "{scene}", "--target", "{target}", "--params", "permeability"],
+     "acts only in porous sand"),
     (["fit", "{scene}", "--target", "{columns}", "--params", "cohesion"], "needs the columns"),
     (["fit", "{scene}", "--target", "{wide}", "--params", "cohesion"], "outside the scene"),
     (["fit", "{three}", "--target", "{csv}", "--params", "cohesion"], "2D scene"),
@@ -135,6 +142,7 @@ BAD = [
     (["sweep", "{scene}", "--grid", "cohesion=500:0:3"], "HIGH > LOW"),
     (["sweep", "{scene}", "--grid", "porosity=0:1:3"], "unknown parameter"),
     (["sweep", "{scene}", "--grid", "friction_angle=10:95:3"], "(0, 90)"),
+    (["sweep", "{scene}", "--grid", "permeability=1e-10:1e-9:2"], "acts only in porous sand"),
     (["sweep", "{scene}", "--grid", "cohesion=-5:5:3"], ">= 0"),
     (["sweep", "{scene}", "--grid", "cohesion=0:5:3", "--grid", "cohesion=0:9:2"], "two --grid"),
 ]  # fmt: skip

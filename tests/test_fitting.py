@@ -183,3 +183,118 @@ def test_secant_gradient_is_the_derivative_of_the_step_averaged_loss():
     kd = 200.0 * SECANT_STEP
     assert float(jac_s[1, 0]) == pytest.approx(float(jac_f[1, 0]) * np.sin(kd) / kd, abs=2e-3)
     assert abs(float(jac_f[1, 0])) > 10 * abs(float(jac_s[1, 0]))
+
+
+def wet_column(kappa: float) -> dict:
+    """A porous sand column 5 × 4 against the left wall beside a pool 8 × 2, 0.1 s."""
+    return {
+        "name": "wet_column",
+        "domain": {"dim": 2, "lower": [0.0, 0.0], "upper": [0.2, 0.06], "spacing": 0.01},
+        "time": {"duration": 0.1, "frame_every": 0.05},
+        "water": {"speed_of_sound": 7.0},
+        "sand": {
+            "cohesion": 50.0,
+            "porosity": 0.4,
+            "permeability": kappa,
+            "capillary_pressure": 4000.0,
+        },  # fmt: skip
+        "neighbors": {"backend": "jax"},
+        "body": [
+            {"material": "sand", "shape": "box", "lower": [0.0, 0.0], "upper": [0.05, 0.04]},
+            {"material": "water", "shape": "box", "lower": [0.05, 0.0], "upper": [0.13, 0.02]},
+        ],
+        "output": {"formats": ["npz"], "preview": False},
+    }
+
+
+@pytest.fixture(scope="module")
+def wet_run(tmp_path_factory):
+    """The wet column's run at κ = 1e-9 m² in a folder, and the scene at that κ."""
+    from jaxsand import driver, load_scene
+
+    out = tmp_path_factory.mktemp("wet") / "run"
+    scene = load_scene(wet_column(1e-9))
+    driver.simulate(scene, out, progress=False)
+    return out, scene
+
+
+def test_a_porous_run_is_a_target_with_its_absorbed_water(wet_run):
+    """A porous run's target holds the absorbed water's profile, whose area is the water the
+    sand holds (Σ m_f / ρ_w, over floor points that reach past the walls); the fit's residuals
+    vanish at the run's κ (the run's own backend) and grow with κ off by 3× either way, more
+    the further."""
+    from fitting.problem import densities_of, make_problem, profile_grid, residuals
+    from fitting.targets import from_run
+    from jaxsand.io import load_frames
+
+    out, scene = wet_run
+    bins, width = profile_grid(scene)
+    target = from_run(out, bins, width, densities_of(scene))
+    assert target.materials == ("water", "sand", "absorbed")
+    last = load_frames(out)[-1]
+    held = float(np.sum(np.where(last["kind"] == 2, last["absorbed"], 0.0))) / 1000.0
+    wide = np.linspace(-0.05, 0.25, 121)
+    area = float(np.trapezoid(from_run(out, wide, width, densities_of(scene)).profiles[2, -1],
+                              wide))  # fmt: skip
+    assert held > 0 and area == pytest.approx(held, rel=0.02)
+    problem = make_problem(scene, fp.lookup("permeability"), target)
+    rms = jax.jit(lambda v: jnp.sqrt(jnp.mean(residuals(problem, v) ** 2)))
+    size = [float(rms(jnp.asarray([k])))
+            for k in (1e-9, 3e-9, 0.33e-9, 0.1e-9)]  # fmt: skip
+    assert size[0] < 1e-4 and min(size[1:]) > 20 * size[0], size
+    assert size[3] > size[1], size
+
+
+def test_permeability_and_absorbed_targets_need_porous_sand(wet_run):
+    from fitting.problem import make_problem, profile_grid
+    from jaxsand import load_scene
+
+    dry = wet_column(1e-9)
+    dry["sand"] = {"cohesion": 50.0}
+    scene = load_scene(dry)
+    bins, width = profile_grid(scene)
+    held = Target(("sand", "absorbed"), np.array([0.05]), bins, np.zeros((2, 1, len(bins))),
+                  width, "test")  # fmt: skip
+    with pytest.raises(ValueError, match="acts only in porous sand"):
+        make_problem(scene, fp.lookup("permeability"), held)
+    with pytest.raises(ValueError, match="not porous"):
+        make_problem(scene, fp.lookup("cohesion"), held)
+
+
+def test_wetting_depth_and_absorbed_fraction_of_a_known_state():
+    """Held water 1 kg at 0.3 m and 3 kg at 0.5 m beyond a face at 0.2 m: depth 0.25 m (0.15 m
+    measured from a face at 0.6 m the other way); 2 kg of free water: fraction 4/6. A water
+    particle's absorbed field and a free slot do not count."""
+    from fitting.profiles import absorbed_fraction, wetting_depth
+
+    x = jnp.asarray([[0.3, 0.0], [0.5, 0.0], [0.1, 0.0], [0.9, 0.0]])
+    kind = jnp.asarray([2, 2, 1, 0])
+    absorbed = jnp.asarray([1.0, 3.0, 5.0, 7.0])
+    mass = jnp.asarray([10.0, 10.0, 2.0, 9.0])
+    assert float(wetting_depth(x, kind, absorbed, 0.2)) == pytest.approx(0.25)
+    assert float(wetting_depth(x, kind, absorbed, 0.6, direction=-1.0)) == pytest.approx(0.15)
+    assert float(absorbed_fraction(kind, mass, absorbed)) == pytest.approx(4.0 / 6.0)
+    assert float(wetting_depth(x, kind, jnp.zeros(4), 0.2)) == 0.0
+
+
+def test_a_wetting_series_fit_recovers_permeability_from_three_times_off(wet_run):
+    """κ from the wetting depth at 0.05 and 0.1 s of the wet column (the target at 1e-9 m²), by
+    Gauss–Newton on forward-mode derivatives from 3e-9 m²: within 5 %."""
+    from fitting.calibrate import make_optimizer
+    from fitting.problem import series_residuals
+    from fitting.profiles import wetting_depth
+
+    _, scene = wet_run
+    params = fp.lookup("permeability")
+    times = [0.05, 0.1]
+
+    def depth(f):
+        return wetting_depth(f.x, f.kind, f.absorbed, 0.05, direction=-1.0)
+
+    truth = np.asarray(jax.jit(series_residuals(scene, params, depth, times, np.zeros(2)))(
+        jnp.asarray([1e-9])))  # fmt: skip
+    assert np.all(truth > 0) and truth[1] > truth[0]
+    res = series_residuals(scene, params, depth, times, truth, scale=0.01)
+    fit = calibrate(res, params, {"permeability": 3e-9}, max_steps=12, progress=False,
+                    optimizer=make_optimizer("gauss-newton", 0.1, 12, 1.0))  # fmt: skip
+    assert fit.values["permeability"] == pytest.approx(1e-9, rel=0.05), fit.values

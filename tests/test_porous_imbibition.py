@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from scipy.special import erfcinv
 
+from fitting.profiles import wetting_depth
 from jaxsand import load_scene
 from jaxsand import rollout as ro
 from jaxsand.core.errors import check
@@ -195,23 +196,16 @@ def test_the_laplacian_factor_is_one_inside_a_thick_bed():
     assert strip_law() < 0.8 / PHI0
 
 
-def wetting_depth(state) -> jax.Array:
-    """The depth of the water the strip holds: Σ m_f (x − x_face) / Σ m_f [m], a smooth measure
-    of the wetting front (the centroid of the absorbed water)."""
-    sand = state.kind == SAND
-    held = jnp.where(sand, state.absorbed, 0.0)
-    return jnp.sum(held * (state.x[:, 0] - POOL)) / jnp.sum(held)
-
-
 def test_the_wetting_depth_has_a_gradient_in_permeability_that_matches_its_secant(scene):
     """Acceptance (f), first part: d(depth)/d(ln κ) by reverse mode through 200 steps within 25 %
-    of the secant over ±10 % of κ, and positive (more permeable, deeper)."""
+    of the secant over ±10 % of κ, and positive (more permeable, deeper); the depth is the fit's
+    (``fitting.profiles.wetting_depth``, the centroid of the absorbed water)."""
     state, nbrs, _ = ro.initialize_jit(scene.state, scene.params, scene.cfg)
 
     def depth(log_kappa):
         params = with_leaf(scene.params, "sand.permeability", jnp.exp(log_kappa))
         final, _, _ = ro.advance(state, nbrs, params, scene.cfg, 200)
-        return wetting_depth(final)
+        return wetting_depth(final.x, final.kind, final.absorbed, POOL)
 
     value_and_grad = jax.jit(jax.value_and_grad(depth))  # one compilation for the three points
     log_k = jnp.log(jnp.float32(KAPPA))
