@@ -1,8 +1,12 @@
-"""A vmapped sweep of 16 parameter sets against 16 single runs: the same measures (allclose), and
-the throughput of each (runs per second, medians after the jit warm-up, in the same process).
+"""A sweep of 16 parameter sets against 16 single runs: the same measures (allclose), and the
+throughput of each (runs per second, medians of ``--repeat`` timings after the jit warm-up).
 
 The scene is examples/sand_column_fit_2d.toml at ``--spacing`` for ``--duration`` seconds; the
-sets are a 4 × 4 grid of φ in [25°, 40°] and c in [0, 200] Pa.
+sets are a 4 × 4 grid of φ in [25°, 40°] and c in [0, 200] Pa. Two child processes, one after
+the other in this run: one on one jax device (as a plain ``python`` session starts), one with a
+device per CPU core (``XLA_FLAGS=--xla_force_host_platform_device_count``, as ``jaxsand sweep``
+starts). Each times the 16 single runs and the sweep with each device's share vmapped and
+mapped (``fitting.sweep.batched``); the ratios are against the single runs on one device.
 
     python benchmarks/sweep_throughput.py --spacing 0.01 --duration 0.2
 """
@@ -10,32 +14,30 @@ sets are a 4 × 4 grid of φ in [25°, 40°] and c in [0, 200] Pa.
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
+import sys
 import time
 from pathlib import Path
-
-import jax
-import jax.numpy as jnp
-import numpy as np
-
-from fitting import parameters as fp
-from fitting.cli import observables
-from fitting.sweep import grid, sweep
-from jaxsand import load_scene
 
 EXAMPLE = Path(__file__).parent.parent / "examples" / "sand_column_fit_2d.toml"
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--spacing", type=float, default=0.01)
-    ap.add_argument("--duration", type=float, default=0.2)
-    ap.add_argument("--repeat", type=int, default=3)
-    args = ap.parse_args()
-    text = EXAMPLE.read_text().replace("spacing = 0.0043", f"spacing = {args.spacing:g}")
-    text = text.replace("duration = 0.4", f"duration = {args.duration:g}")
-    text = text.replace("frame_every = 0.1", f"frame_every = {args.duration:g}")
+def child(spacing: float, duration: float, repeat: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
     import tomllib
 
+    from fitting import parameters as fp
+    from fitting.cli import observables
+    from fitting.sweep import grid, sweep
+    from jaxsand import load_scene
+
+    text = EXAMPLE.read_text().replace("spacing = 0.0043", f"spacing = {spacing:g}")
+    text = text.replace("duration = 0.4", f"duration = {duration:g}")
+    text = text.replace("frame_every = 0.1", f"frame_every = {duration:g}")
     scene = load_scene(tomllib.loads(text))
     params = fp.lookup("friction_angle,cohesion")
     sets = grid({"friction_angle": np.linspace(25.0, 40.0, 4), "cohesion": np.linspace(0, 200, 4)})
@@ -45,32 +47,58 @@ def main():
         return observables(scene, v, params)
 
     single = jax.jit(fn)
+    cases = {
+        "singles": lambda: [jax.device_get(single(jnp.asarray(v, jnp.float32))) for v in values],
+        "vmap": lambda: sweep(fn, values, batch="vmap"),
+        "map": lambda: sweep(fn, values, batch="map"),
+    }
+    out = {"devices": len(jax.devices()), "particles": int(np.sum(scene.state.kind != 0)),
+           "steps": scene.n_frames * scene.steps_per_frame}  # fmt: skip
+    reference = None
+    for name, run in cases.items():
+        result = run()  # warm-up (compiles)
+        if name == "singles":
+            reference = {k: np.array([r[k] for r in result]) for k in result[0]}
+        else:
+            for k in reference:
+                np.testing.assert_allclose(result[k], reference[k], rtol=1e-5, atol=1e-6)
+        times = []
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            run()
+            times.append(time.perf_counter() - t0)
+        out[name] = float(np.median(times))
+    return out
 
-    def singles():
-        return [jax.device_get(single(jnp.asarray(v, jnp.float32))) for v in values]
 
-    def batch():
-        return sweep(fn, values)
-
-    one, many = singles(), batch()  # warm-up (compiles)
-    for k in many:
-        np.testing.assert_allclose(many[k], [o[k] for o in one], rtol=1e-5, atol=1e-6)
-    t_single, t_batch = [], []
-    for _ in range(args.repeat):
-        t0 = time.perf_counter()
-        singles()
-        t_single.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        batch()
-        t_batch.append(time.perf_counter() - t0)
-    n = int(np.sum(np.asarray(scene.state.kind) != 0))
-    ts, tb = float(np.median(t_single)), float(np.median(t_batch))
-    print(f"{n} particles, {scene.n_frames * scene.steps_per_frame} steps, 16 sets, "
-          f"{len(jax.devices())} device(s); vmapped equals singles (rtol 1e-5)")  # fmt: skip
-    print("| | wall [s] | runs/s |\n|---|---|---|")
-    print(f"| 16 single runs | {ts:.2f} | {16 / ts:.2f} |")
-    print(f"| one vmapped sweep | {tb:.2f} | {16 / tb:.2f} |")
-    print(f"throughput ratio (sweep / singles): {ts / tb:.2f}")
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--spacing", type=float, default=0.01)
+    ap.add_argument("--duration", type=float, default=0.2)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        print(json.dumps(child(args.spacing, args.duration, args.repeat)))
+        return
+    runs = []
+    for count in (1, os.cpu_count() or 1):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={count}")
+        cmd = [sys.executable, __file__, "--child", "--spacing", str(args.spacing),
+               "--duration", str(args.duration), "--repeat", str(args.repeat)]  # fmt: skip
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+        runs.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    base = runs[0]["singles"]
+    print(f"{runs[0]['particles']} particles, {runs[0]['steps']} steps, 16 sets; the sweeps "
+          "equal the single runs (rtol 1e-5)")  # fmt: skip
+    print(
+        "| devices | 16 single runs [s] | sweep, vmap [s] | sweep, map [s] | "
+        "vmap / singles on 1 device | map / singles on 1 device |"
+    )
+    print("|---|---|---|---|---|---|")
+    for r in runs:
+        print(f"| {r['devices']} | {r['singles']:.2f} | {r['vmap']:.2f} | {r['map']:.2f} | "
+              f"{base / r['vmap']:.2f}× | {base / r['map']:.2f}× |")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ Where the loss is rough on small scales (a cohesive collapse: the tension cut te
 at thresholds, and the loss of a whole run to rest wiggles at the scale of tenths of a degree),
 the exact derivative is the slope of the wiggles, not the trend. ``gradient="secant"`` is the
 smoothed estimate: J by central secants over ±``secant_step`` in u (0.05: 5 % of a cohesion,
-about 0.7° of a friction angle near 30°), from 2P + 1 runs made in one vmapped batch; it is the
+about 0.7° of a friction angle near 30°), from 2P + 1 runs made in one batch; it is the
 derivative of the loss averaged over that step, which is what a descent over such steps needs.
 
 The standard deviations are the Gauss–Newton (Laplace) estimate at the result: with J the
@@ -41,9 +41,8 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-from jaxsand.core.sweep import SWEEP_AXIS
-
 from .parameters import Parameter
+from .sweep import batched
 
 
 class Calibration(NamedTuple):
@@ -129,7 +128,8 @@ def loss_and_gradient(
     """u [P] -> (L(u), ∇_u L [P], J [N, P] or None, r [N] or None) with L the mean square of
     ``residual_fn`` (of values [P] in scene units), jitted; ``gradient`` "forward" (jacfwd, with
     the Jacobian and residuals), "secant" (central secants over ±secant_step in u, from one
-    vmapped batch of 2P + 1 runs) or "reverse" (value_and_grad, without J and r)."""
+    batch of 2P + 1 runs, ``fitting.sweep.batched``: vmapped on an accelerator, one after another
+    on a CPU) or "reverse" (value_and_grad, without J and r)."""
 
     def resid_u(u):
         return residual_fn(_to_values(parameters, u))
@@ -145,7 +145,7 @@ def loss_and_gradient(
         def fn(u):
             steps = secant_step * jnp.eye(u.shape[0], dtype=u.dtype)
             points = jnp.concatenate([u[None, :], u + steps, u - steps])
-            rs = jax.vmap(resid_u, axis_name=SWEEP_AXIS)(points)
+            rs = batched(resid_u)(points)
             r, p = rs[0], u.shape[0]
             jac = ((rs[1 : 1 + p] - rs[1 + p :]) / (2.0 * secant_step)).T
             return jnp.mean(r * r), 2.0 * (jac.T @ r) / r.size, jac, r
@@ -245,7 +245,9 @@ def calibrate(
     jac_u, r = best_at
     dv_du = np.array([float(jax.grad(p.transform.forward)(best_u[i]))
                       for i, p in enumerate(parameters)])  # fmt: skip
-    std = gauss_newton_std(np.asarray(jac_u) / dv_du[None, :], r, n_independent)
+    # the covariance in u (well scaled: a permeability's dv/du is ~1e-9), carried to the values
+    # by the linearisation v(u) (the delta method): std_v = |dv/du| std_u
+    std = gauss_newton_std(jac_u, r, n_independent) * np.abs(dv_du)
     return Calibration(
         values=dict(zip(names, values.tolist(), strict=True)),
         std=dict(zip(names, std.tolist(), strict=True)),

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -256,11 +257,23 @@ def sweep_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def host_devices() -> None:
+    """Make one jax device of each CPU core (``fitting.sweep``: a sweep on a CPU runs each
+    device's share of the batch on its own core), unless XLA_FLAGS already sets their number.
+    Takes effect only before jax starts, as in the console script."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        count = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
+        os.environ["XLA_FLAGS"] = f"{flags} {count}".strip()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``jaxsand`` console script."""
     parser, sub = base.parser()
     _add_commands(sub)
     args = parser.parse_args(argv)
+    if args.command == "sweep":
+        host_devices()
     if args.command == "fit":
         return fit(args)
     if args.command == "sweep":

@@ -1,18 +1,26 @@
-"""``sweep``: a function of the parameters evaluated over a batch of parameter sets, as one vmapped
-jit, sharded across the jax devices when there are several, in chunks that bound the memory.
+"""``sweep``: a function of the parameters evaluated over a batch of parameter sets in one jit,
+sharded across the jax devices when there are several, in chunks that bound the memory.
 
-The vmapped axis is named ``jaxsand.core.sweep.SWEEP_AXIS``: the runs of a batch then share
-the decision to rebuild their neighbor lists (``shared_over_sweep``), which keeps the rebuild a
-branch instead of running it at every step of every run.
+Sharding is JAX's own SPMD: the batch axis of the values is laid over a one-axis device mesh and
+``jax.shard_map`` runs each device's share of the batch there. Within a device the share runs
+``batch``-wise (``batched``):
 
-Sharding is JAX's own SPMD: the batch axis of the values is laid over a one-axis device mesh
-(``jax.sharding.NamedSharding``), and the jitted vmap runs each device's share of the batch
-there. On a CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set before jax is
-imported) makes N devices of the host's cores.
+- ``"vmap"``, one vectorised run of the whole share (the choice on a GPU). The vmapped axis is
+  named ``jaxsand.core.sweep.SWEEP_AXIS``: the runs of a batch then share the decision to
+  rebuild their neighbor lists (``shared_over_sweep``), which keeps the rebuild a branch
+  instead of running it at every step of every run.
+- ``"map"``, the runs one after another (``jax.lax.map``; the choice on a CPU). XLA:CPU's
+  batched gathers and scatters make one vmapped step of 16 runs cost twice 16 single steps
+  (docs/fitting.md), so on a CPU a sweep gains its speed from devices, not from vectorising.
+
+On a CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set before jax starts; the
+``jaxsand sweep`` command sets it to the number of cores unless it is set) makes N devices of
+the host's cores, each running its share on its own core.
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections.abc import Callable, Sequence
@@ -23,6 +31,24 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxsand.core.sweep import SWEEP_AXIS
+
+BATCHES = ("vmap", "map")
+
+
+def default_batch() -> str:
+    """How a device runs a batch by default: "map" on a CPU, "vmap" on an accelerator."""
+    return "map" if jax.default_backend() == "cpu" else "vmap"
+
+
+def batched(fn: Callable, batch: str | None = None) -> Callable:
+    """rows [B, ...] -> fn(rows[b]) stacked over b: ``jax.vmap`` over the axis SWEEP_AXIS
+    ("vmap") or ``jax.lax.map`` ("map"); default ``default_batch()``."""
+    batch = batch or default_batch()
+    if batch == "vmap":
+        return jax.vmap(fn, axis_name=SWEEP_AXIS)
+    if batch == "map":
+        return lambda rows: jax.lax.map(fn, rows)
+    raise ValueError(f"batch must be one of {list(BATCHES)}, got {batch!r}")
 
 
 def grid(axes: dict[str, Sequence[float]]) -> dict[str, np.ndarray]:
@@ -51,18 +77,34 @@ def parse_range(text: str) -> tuple[str, np.ndarray]:
     return name.strip(), np.linspace(lo, hi, n)
 
 
+@functools.lru_cache(maxsize=8)
+def _runner(fn: Callable, batch: str, devices: tuple):
+    """(the jitted sweep of ``fn`` over rows sharded on ``devices``, the rows' sharding), kept
+    for the next sweep of the same ``fn`` (compiled once, as a jitted single run is)."""
+    mesh = Mesh(np.array(devices), ("batch",))
+    spec = PartitionSpec("batch")
+    # check_vma off: the stages' pmax over the vmapped SWEEP_AXIS (shared_over_sweep) is not
+    # an axis of the mesh, which the varying-axes check of shard_map refuses
+    run = jax.jit(
+        jax.shard_map(batched(fn, batch), mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    )
+    return run, NamedSharding(mesh, spec)
+
+
 def sweep(
     fn: Callable,
     values: np.ndarray,
     chunk: int | None = None,
     devices: Sequence | None = None,
     progress: Callable | None = None,
+    batch: str | None = None,
 ):
-    """fn(values[b]) for every row b of ``values`` [B, P]: one jitted ``jax.vmap(fn)`` over rows,
-    ``chunk`` rows at a time (default all; rounded up to a multiple of the devices), the rows of
-    a chunk sharded over ``devices`` (default ``jax.devices()``). The last chunk is padded with
-    copies of its last row, and the padding dropped. Returns fn's outputs stacked over B (a
-    pytree of [B, ...] NumPy arrays). ``progress(done, total)`` is called after each chunk."""
+    """fn(values[b]) for every row b of ``values`` [B, P]: one jit over rows, ``chunk`` rows at a
+    time (default all; rounded up to a multiple of the devices), the rows of a chunk sharded over
+    ``devices`` (default ``jax.devices()``), each device's rows run ``batch``-wise (``batched``).
+    The last chunk is padded with copies of its last row, and the padding dropped. Returns fn's
+    outputs stacked over B (a pytree of [B, ...] NumPy arrays). ``progress(done, total)`` is
+    called after each chunk."""
     values = np.asarray(values, np.float32)
     if values.ndim != 2 or len(values) == 0:
         raise ValueError("values must be a non-empty [B, P] array of parameter sets")
@@ -71,15 +113,13 @@ def sweep(
     b = len(values)
     chunk = b if chunk is None else max(1, min(chunk, b))
     chunk = n_dev * math.ceil(chunk / n_dev)
-    mesh = Mesh(np.array(devices), ("batch",))
-    sharding = NamedSharding(mesh, PartitionSpec("batch"))
-    batched = jax.jit(jax.vmap(fn, axis_name=SWEEP_AXIS), in_shardings=sharding)
+    run, sharding = _runner(fn, batch or default_batch(), tuple(devices))
     out = []
     for start in range(0, b, chunk):
         rows = values[start : start + chunk]
         pad = chunk - len(rows)
         rows = np.concatenate([rows, np.repeat(rows[-1:], pad, axis=0)]) if pad else rows
-        result = jax.device_get(batched(jax.device_put(jnp.asarray(rows), sharding)))
+        result = jax.device_get(run(jax.device_put(jnp.asarray(rows), sharding)))
         keep = chunk - pad
         out.append(jax.tree.map(lambda a, k=keep: np.asarray(a)[:k], result))
         if progress is not None:

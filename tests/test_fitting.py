@@ -110,6 +110,25 @@ def test_gauss_newton_std_of_a_linear_model():
     assert std[0] == pytest.approx(sigma / (a * np.sqrt(n)), rel=0.1)
 
 
+def test_calibrate_std_of_parameters_on_scales_a_billion_apart():
+    """A linear model of c [Pa] and κ [m²] with noise σ on n points each, r = (c − c*)/10 and
+    (κ − κ*)/1e-10 plus noise: the fit's std is σ·10/√n for c and σ·1e-10/√n for κ, both (the
+    Jacobian's columns differ by 1e10 in the values; the std is computed where they do not)."""
+    rng = np.random.default_rng(1)
+    n, sigma = 200, 0.05
+    noise = jnp.asarray(sigma * rng.standard_normal((2, n)), jnp.float32)
+    params = fp.lookup("cohesion,permeability")
+
+    def residual_fn(v):
+        return jnp.concatenate([(v[0] - 90.0) / 10.0 + noise[0], (v[1] - 2e-9) / 1e-10 + noise[1]])
+
+    fit = calibrate(residual_fn, params, {"cohesion": 60.0, "permeability": 5e-9}, progress=False,
+                    optimizer=gauss_newton(), max_steps=30, patience=30)  # fmt: skip
+    assert fit.values["cohesion"] == pytest.approx(90.0, abs=0.3)
+    assert fit.std["cohesion"] == pytest.approx(sigma * 10.0 / np.sqrt(n), rel=0.15)
+    assert fit.std["permeability"] == pytest.approx(sigma * 1e-10 / np.sqrt(n), rel=0.15)
+
+
 def test_parse_range_and_grid():
     name, values = parse_range("cohesion=0:500:3")
     assert name == "cohesion" and list(values) == [0.0, 250.0, 500.0]
@@ -122,9 +141,10 @@ def _model(v):
     return {"a": jnp.sin(v[0]) * v[1], "b": jnp.cumsum(v) ** 2}
 
 
-def test_sweep_equals_single_calls_in_chunks():
+@pytest.mark.parametrize("batch", ["vmap", "map"])
+def test_sweep_equals_single_calls_in_chunks(batch):
     values = np.random.default_rng(1).uniform(0.0, 2.0, (7, 2))
-    out = sweep(_model, values, chunk=3)
+    out = sweep(_model, values, chunk=3, batch=batch)
     single = [jax.jit(_model)(jnp.asarray(v, jnp.float32)) for v in values]
     np.testing.assert_allclose(out["a"], [s["a"] for s in single], rtol=1e-6)
     np.testing.assert_allclose(out["b"], np.stack([s["b"] for s in single]), rtol=1e-6)
@@ -146,10 +166,11 @@ SHARDED = textwrap.dedent(
     pars = fp.lookup("friction_angle,cohesion")
     values = np.array([[25.0, 0.0], [30.0, 50.0], [35.0, 100.0], [40.0, 0.0], [28.0, 20.0]])
     fn = lambda v: observables(scene, v, pars)
-    sharded = sweep(fn, values)
-    plain = sweep(fn, values, devices=jax.devices()[:1])
-    for k in plain:
-        np.testing.assert_allclose(sharded[k], plain[k], rtol=1e-5, atol=1e-7)
+    plain = sweep(fn, values, devices=jax.devices()[:1], batch="vmap")
+    for batch in ("vmap", "map"):
+        sharded = sweep(fn, values, batch=batch)
+        for k in plain:
+            np.testing.assert_allclose(sharded[k], plain[k], rtol=1e-5, atol=1e-7)
     assert np.ptp(plain["centroid_x"]) > 0
     print("ok", sorted(plain))
     """
@@ -158,7 +179,8 @@ SHARDED = textwrap.dedent(
 
 def test_sweep_sharded_over_four_host_devices_equals_unsharded():
     """With XLA_FLAGS=--xla_force_host_platform_device_count=4 a sweep of five runs of a small
-    collapse (padded to eight, two a device) equals the same sweep on one device."""
+    collapse (padded to eight, two a device), vmapped or mapped on each device, equals the
+    vmapped sweep on one device."""
     tests = os.path.dirname(__file__)
     proc = subprocess.run([sys.executable, "-c", SHARDED.format(tests=tests)],
                           capture_output=True, text=True, timeout=600)  # fmt: skip
