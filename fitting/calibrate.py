@@ -42,7 +42,7 @@ import optax
 from tqdm.auto import tqdm
 
 from .parameters import Parameter
-from .sweep import batched
+from .sweep import over_devices
 
 
 class Calibration(NamedTuple):
@@ -128,8 +128,8 @@ def loss_and_gradient(
     """u [P] -> (L(u), ∇_u L [P], J [N, P] or None, r [N] or None) with L the mean square of
     ``residual_fn`` (of values [P] in scene units), jitted; ``gradient`` "forward" (jacfwd, with
     the Jacobian and residuals), "secant" (central secants over ±secant_step in u, from one
-    batch of 2P + 1 runs, ``fitting.sweep.batched``: vmapped on an accelerator, one after another
-    on a CPU) or "reverse" (value_and_grad, without J and r)."""
+    batch of 2P + 1 runs split over the jax devices, ``fitting.sweep.over_devices``: vmapped on an
+    accelerator, one after another on a CPU) or "reverse" (value_and_grad, without J and r)."""
 
     def resid_u(u):
         return residual_fn(_to_values(parameters, u))
@@ -145,7 +145,7 @@ def loss_and_gradient(
         def fn(u):
             steps = secant_step * jnp.eye(u.shape[0], dtype=u.dtype)
             points = jnp.concatenate([u[None, :], u + steps, u - steps])
-            rs = batched(resid_u)(points)
+            rs = over_devices(resid_u)(points)
             r, p = rs[0], u.shape[0]
             jac = ((rs[1 : 1 + p] - rs[1 + p :]) / (2.0 * secant_step)).T
             return jnp.mean(r * r), 2.0 * (jac.T @ r) / r.size, jac, r

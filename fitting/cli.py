@@ -258,8 +258,9 @@ def sweep_command(args: argparse.Namespace) -> int:
 
 
 def host_devices() -> None:
-    """Make one jax device of each CPU core (``fitting.sweep``: a sweep on a CPU runs each
-    device's share of the batch on its own core), unless XLA_FLAGS already sets their number.
+    """Make one jax device of each CPU core (``fitting.sweep``: a sweep, or the secant runs of a
+    fit, on a CPU run each device's share of the batch on its own core), unless XLA_FLAGS
+    already sets their number.
     Takes effect only before jax starts, as in the console script."""
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
@@ -272,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
     parser, sub = base.parser()
     _add_commands(sub)
     args = parser.parse_args(argv)
-    if args.command == "sweep":
+    if args.command in ("sweep", "fit"):
         host_devices()
     if args.command == "fit":
         return fit(args)

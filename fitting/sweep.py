@@ -14,8 +14,8 @@ Sharding is JAX's own SPMD: the batch axis of the values is laid over a one-axis
   (docs/fitting.md), so on a CPU a sweep gains its speed from devices, not from vectorising.
 
 On a CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set before jax starts; the
-``jaxsand sweep`` command sets it to the number of cores unless it is set) makes N devices of
-the host's cores, each running its share on its own core.
+``jaxsand sweep`` and ``jaxsand fit`` commands set it to the number of cores unless it is set)
+makes N devices of the host's cores, each running its share on its own core.
 """
 
 from __future__ import annotations
@@ -75,6 +75,29 @@ def parse_range(text: str) -> tuple[str, np.ndarray]:
     if n < 1 or (n > 1 and not hi > lo):
         raise ValueError(f"bad grid {text!r}: COUNT must be >= 1 and HIGH > LOW")
     return name.strip(), np.linspace(lo, hi, n)
+
+
+def over_devices(fn: Callable, batch: str | None = None, devices: Sequence | None = None):
+    """rows [B, ...] -> fn(rows[b]) stacked over b, the rows split over ``devices`` (default
+    ``jax.devices()``) with ``jax.shard_map`` and each device's share run ``batch``-wise
+    (``batched``); B is padded to a multiple of the devices with copies of the last row, and
+    the padding dropped. For use inside a jit (the secant gradients of ``fitting.calibrate``)."""
+    devices = tuple(devices or jax.devices())
+    inner = batched(fn, batch)
+    if len(devices) == 1:
+        return inner
+    spec = PartitionSpec("batch")
+    mesh = Mesh(np.array(devices), ("batch",))
+    sharded = jax.shard_map(inner, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+
+    def run(rows):
+        b = rows.shape[0]
+        pad = (-b) % len(devices)
+        if pad:
+            rows = jnp.concatenate([rows, jnp.repeat(rows[-1:], pad, axis=0)])
+        return jax.tree.map(lambda a: a[:b], sharded(rows))
+
+    return run
 
 
 @functools.lru_cache(maxsize=8)

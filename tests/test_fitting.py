@@ -159,7 +159,7 @@ SHARDED = textwrap.dedent(
     from test_sand_plastic_gradients import small_collapse
     from fitting import parameters as fp
     from fitting.cli import observables
-    from fitting.sweep import sweep
+    from fitting.sweep import over_devices, sweep
     assert len(jax.devices()) == 4
     scene = small_collapse(0.0)
     scene = scene._replace(n_frames=1, steps_per_frame=40)
@@ -172,6 +172,10 @@ SHARDED = textwrap.dedent(
         for k in plain:
             np.testing.assert_allclose(sharded[k], plain[k], rtol=1e-5, atol=1e-7)
     assert np.ptp(plain["centroid_x"]) > 0
+    rows = jax.numpy.asarray(values, "float32")
+    inside = jax.jit(over_devices(fn))(rows)  # inside a jit, five rows padded to eight
+    for k in plain:
+        np.testing.assert_allclose(inside[k], plain[k], rtol=1e-5, atol=1e-7)
     print("ok", sorted(plain))
     """
 )
@@ -180,7 +184,8 @@ SHARDED = textwrap.dedent(
 def test_sweep_sharded_over_four_host_devices_equals_unsharded():
     """With XLA_FLAGS=--xla_force_host_platform_device_count=4 a sweep of five runs of a small
     collapse (padded to eight, two a device), vmapped or mapped on each device, equals the
-    vmapped sweep on one device."""
+    vmapped sweep on one device, and so do the same runs split over the devices inside a jit
+    (``over_devices``, as the secant gradients run)."""
     tests = os.path.dirname(__file__)
     proc = subprocess.run([sys.executable, "-c", SHARDED.format(tests=tests)],
                           capture_output=True, text=True, timeout=600)  # fmt: skip
