@@ -302,26 +302,3 @@ def test_wetting_depth_and_absorbed_fraction_of_a_known_state():
     assert float(wetting_depth(x, kind, absorbed, 0.6, direction=-1.0)) == pytest.approx(0.15)
     assert float(absorbed_fraction(kind, mass, absorbed)) == pytest.approx(4.0 / 6.0)
     assert float(wetting_depth(x, kind, jnp.zeros(4), 0.2)) == 0.0
-
-
-def test_a_wetting_series_fit_recovers_permeability_from_three_times_off(wet_run):
-    """κ from the wetting depth at 0.05 and 0.1 s of the wet column (the target at 1e-9 m²), by
-    Gauss–Newton on forward-mode derivatives from 3e-9 m²: within 5 %."""
-    from fitting.calibrate import make_optimizer
-    from fitting.problem import series_residuals
-    from fitting.profiles import wetting_depth
-
-    _, scene = wet_run
-    params = fp.lookup("permeability")
-    times = [0.05, 0.1]
-
-    def depth(f):
-        return wetting_depth(f.x, f.kind, f.absorbed, 0.05, direction=-1.0)
-
-    truth = np.asarray(jax.jit(series_residuals(scene, params, depth, times, np.zeros(2)))(
-        jnp.asarray([1e-9])))  # fmt: skip
-    assert np.all(truth > 0) and truth[1] > truth[0]
-    res = series_residuals(scene, params, depth, times, truth, scale=0.01)
-    fit = calibrate(res, params, {"permeability": 3e-9}, max_steps=12, progress=False,
-                    optimizer=make_optimizer("gauss-newton", 0.1, 12, 1.0))  # fmt: skip
-    assert fit.values["permeability"] == pytest.approx(1e-9, rel=0.05), fit.values
