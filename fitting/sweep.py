@@ -81,13 +81,15 @@ def over_devices(fn: Callable, batch: str | None = None, devices: Sequence | Non
     """rows [B, ...] -> fn(rows[b]) stacked over b, the rows split over ``devices`` (default
     ``jax.devices()``) with ``jax.shard_map`` and each device's share run ``batch``-wise
     (``batched``); B is padded to a multiple of the devices with copies of the last row, and
-    the padding dropped. For use inside a jit (the secant gradients of ``fitting.calibrate``)."""
+    the padding dropped. Jittable (a sweep's chunks, the secants of ``fitting.calibrate``)."""
     devices = tuple(devices or jax.devices())
     inner = batched(fn, batch)
     if len(devices) == 1:
         return inner
     spec = PartitionSpec("batch")
     mesh = Mesh(np.array(devices), ("batch",))
+    # check_vma off: the stages' pmax over the vmapped SWEEP_AXIS (shared_over_sweep) is not
+    # an axis of the mesh, which the varying-axes check of shard_map refuses
     sharded = jax.shard_map(inner, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
 
     def run(rows):
@@ -102,16 +104,10 @@ def over_devices(fn: Callable, batch: str | None = None, devices: Sequence | Non
 
 @functools.lru_cache(maxsize=8)
 def _runner(fn: Callable, batch: str, devices: tuple):
-    """(the jitted sweep of ``fn`` over rows sharded on ``devices``, the rows' sharding), kept
-    for the next sweep of the same ``fn`` (compiled once, as a jitted single run is)."""
+    """(the jitted ``over_devices`` of ``fn``, the rows' sharding over ``devices``), kept for the
+    next sweep of the same ``fn`` (compiled once, as a jitted single run is)."""
     mesh = Mesh(np.array(devices), ("batch",))
-    spec = PartitionSpec("batch")
-    # check_vma off: the stages' pmax over the vmapped SWEEP_AXIS (shared_over_sweep) is not
-    # an axis of the mesh, which the varying-axes check of shard_map refuses
-    run = jax.jit(
-        jax.shard_map(batched(fn, batch), mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-    )
-    return run, NamedSharding(mesh, spec)
+    return jax.jit(over_devices(fn, batch, devices)), NamedSharding(mesh, PartitionSpec("batch"))
 
 
 def sweep(
