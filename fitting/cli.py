@@ -8,7 +8,7 @@
 material (and of the water porous sand holds) at every target time (a ``jaxsand run`` output
 folder or a CSV of measured profiles, ``fitting.targets``) and writes FIT/result.json
 ``{"params", "std", "loss", ...}`` in the scene file's units, FIT/loss.png and
-FIT/profiles.png. ``sweep`` runs the scene once per set of its grid in vmapped batches and writes
+FIT/profiles.png. ``sweep`` runs the scene once per set of its grid (``fitting.sweep``), writes
 SWEEP/sweep.csv (one row per set: the parameters, the runout, the centroid and the final height
 of the sand, or of the water in a scene without sand) and SWEEP/heatmap.png. Bad input exits
 with status 1 and a one-line message.

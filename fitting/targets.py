@@ -63,9 +63,8 @@ def material_profile(frame, material: str, densities: dict[str, float], bins, wi
     """The height profile [B] of ``material`` (a name of ``MATERIALS``) in ``frame`` (a Frame or
     a mapping with its fields x, kind, mass, absorbed) over ``bins`` smoothed over ``width``."""
     m = MATERIALS[material]
-    field = frame[m.field] if isinstance(frame, dict) else getattr(frame, m.field)
-    x, kind = (frame["x"], frame["kind"]) if isinstance(frame, dict) else (frame.x, frame.kind)
-    return height_profile(x, kind, field, m.kind, densities[m.density], bins, width)
+    f = frame if isinstance(frame, dict) else frame._asdict()
+    return height_profile(f["x"], f["kind"], f[m.field], m.kind, densities[m.density], bins, width)
 
 
 def materials_in(kind: np.ndarray, absorbed: np.ndarray) -> tuple[str, ...]:
