@@ -138,9 +138,7 @@ def main() -> None:
             q, nbr, images, rho, p, params, cfg
         ),
         "sand stage (sand)": lambda q: stage.sand_forces(q, nbr, images, rho, a_other, params, cfg),
-        "  pressure + confining pressure": lambda q: stage.pressure_acceleration(
-            q, nbr, rho, p, cfg
-        ),
+        "  pressure + confining pressure": lambda q: stage.pressure_terms(q, nbr, rho, p, cfg),
         "  velocity gradient (eq. 9)": lambda q: stage.velocity_gradient(q, nbr, rho, cfg),
         "  stress divergence (eqs. 19-20)": lambda q: stage.stress_divergence_acceleration(
             q, nbr, rho, sig, cfg

@@ -14,8 +14,10 @@ from jaxsand.backends import PassInputs, PassLists, Term
 from jaxsand.boundary import walls
 from jaxsand.core.params import Config, NeighborConfig, make_params
 from jaxsand.core.state import SAND, WATER, empty_state
-from jaxsand.physics import water
-from jaxsand.sph import neighbors
+from jaxsand.physics import porous, water
+from jaxsand.physics.sand import elastoplastic as ep
+from jaxsand.physics.sand import stage as sand_stage
+from jaxsand.sph import neighbors, operators
 from jaxsand.sph.pairs import pair_pass
 
 
@@ -205,3 +207,68 @@ def test_jax_only_gives_value_and_gradient_from_the_same_arithmetic():
     eps = 0.02
     fd = (float(forward(mu + eps, one)) - float(forward(mu - eps, one))) / (2 * eps)
     assert float(grad) < 0 and abs(float(grad) - fd) <= 0.05 * abs(fd), (float(grad), fd)
+
+
+def _random_side(cls, n: int, rng):
+    """A side NamedTuple of ``cls`` with random [C] fields: velocities and tensor components about
+    zero, the rest (masses, volumes, 1/ρ, potentials) positive."""
+
+    def field(name):
+        if name[0] in "vf" and name[1:].isdigit() or name.startswith("a_") or name == "pot":
+            return rng.normal(0.0, 1.0, n)
+        return rng.uniform(0.5, 1.5, n)
+
+    return cls(*[jnp.asarray(field(name), jnp.float32) for name in cls._fields])
+
+
+# Each tensor term (the component form) on its own: (name, term, loop, width, side, coefficients).
+TENSOR_TERMS = [
+    ("corrected gradient", operators.gradient_term, "neighbors", operators.GRADIENT_WIDTH,
+     operators.GradientSide, ()),
+    ("corrected gradient of the images", operators.image_gradient_term, "images",
+     operators.GRADIENT_WIDTH, operators.GradientSide, ()),
+    ("symmetric divergence", operators.divergence_term, "neighbors", 3,
+     operators.DivergenceSide, ()),
+    ("sand momentum (MODEL 3.3b)", ep.stress_term, "neighbors", 3, ep.StressSide,
+     ep.StressCoefficients(jnp.float32(0.5), jnp.float32(30.0), jnp.float32(9.81))),
+    ("sand momentum of the images", ep.image_stress_term, "images", 3, ep.StressSide,
+     ep.StressCoefficients(jnp.float32(0.5), jnp.float32(30.0), jnp.float32(9.81))),
+    ("sand pressure and confining pressure", sand_stage.pressure_term, "neighbors", 5,
+     sand_stage.ConfiningSide, ()),
+    ("porous flow (eqs. 28-29)", porous.porous_flow_term, "neighbors", 3, porous.PorousSide,
+     porous.PorousCoefficients(jnp.float32(2.0), jnp.float32(3.0))),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("dim,uniform", [(2, False), (3, True)])
+@pytest.mark.parametrize(
+    "name,term,loop,width,side_cls,coef", TENSOR_TERMS, ids=[t[0] for t in TENSOR_TERMS]
+)
+def test_each_tensor_term_has_the_same_value_and_gradient_on_both_backends(
+    dim, uniform, name, term, loop, width, side_cls, coef
+):
+    s, nbr, cfg = _case(dim, uniform, seed=20 + dim)
+    one = pair_pass(Term(loop, term, width=width))
+    lists = PassLists(nbr, water.wall_images(s, cfg))
+    side = _random_side(side_cls, s.capacity, np.random.default_rng(8))
+    h = water.safe_support(s)
+
+    def f(x, side, c):
+        return one(PassInputs(x, None, h, side, coef), lists, c)
+
+    jax_cfg = cfg.replace(backend="jax")
+    got, want = f(s.x, side, cfg), f(s.x, side, jax_cfg)
+    assert got.shape == want.shape == (s.capacity, width)
+    scale = float(jnp.max(jnp.abs(want)))
+    assert scale > 0.0, name
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=2e-6 * scale)
+    u = jnp.asarray(np.random.default_rng(1).normal(size=want.shape), jnp.float32)
+
+    def loss(x, side, c):
+        return jnp.sum(f(x, side, c) * u)
+
+    grad = jax.jit(jax.grad(loss, argnums=(0, 1)), static_argnums=2)
+    got_g, want_g = grad(s.x, side, cfg), grad(s.x, side, jax_cfg)
+    for g, w in zip(jax.tree.leaves(got_g), jax.tree.leaves(want_g), strict=True):
+        w_scale = float(jnp.max(jnp.abs(w)))
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), atol=1e-4 * w_scale + 1e-30)

@@ -117,12 +117,15 @@ class Term(NamedTuple):
     fn            the term
     vector        the term gives a vector contribution (else a scalar)
     include_self  "neighbors" only: add the term of j = i at r = 0
+    width         > 0: a tensor term of the component form (``jaxsand.sph.pairs``), which
+                  reads the pair vector by its components and gives ``width`` scalars
     """
 
     loop: str
     fn: Callable
     vector: bool = False
     include_self: bool = False
+    width: int = 0
 
 
 class PassInputs(NamedTuple):
@@ -137,9 +140,11 @@ class PassInputs(NamedTuple):
 
 
 class PassLists(NamedTuple):
-    """What a pass reads and does not differentiate: nbr [C, K], the wall images (or None) and
-    the walls' geometry (or None)."""
+    """What a pass reads and does not differentiate: nbr [C, K], the wall images (or None), the
+    walls' geometry (or None) and rows [C] bool, the particles whose sums are wanted (None: all;
+    the others' rows are zero, and the compiled loops skip them)."""
 
     nbr: jnp.ndarray
     images: NamedTuple | None = None
     walls: NamedTuple | None = None
+    rows: jnp.ndarray | None = None

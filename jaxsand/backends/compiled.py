@@ -1,15 +1,17 @@
 """Compiled pair loops for the CPU (Config.backend = "numba"): the only module that imports numba.
 
 The loops are generic: a loop over each particle's neighbor list and a loop over the rows of wall
-images, each in a scalar and a vector form, and a loop over particles and axes for the walls'
+images, each in a scalar, a vector and a tensor form (a term of the component form that gives
+WIDTH scalars, ``jaxsand.sph.pairs``), and a loop over particles and axes for the walls'
 viscosity. They gather the pair geometry (x_ij, r², v_ij·x_ij, the kernel of
 ``kernels.pair_kernel``, the mirror images of ``pairs.reflect``), call a *term* (a pair formula of
 the index form, ``jaxsand.sph.pairs``) and accumulate; a pass specialises them to its terms
 (``Term``). No physics is written here: every formula a loop calls is the registered function of
 its module (``jaxsand.core.formula``), compiled with the vocabulary rebound to scalars.
 
-The loops run in parallel over particles (numba's prange), read each neighbor once, stop at the
-end of a list and are vectorised over the neighbors; they are written for three dimensions (2D
+The loops run in parallel over the wanted particles (``PassLists.rows``, shared out evenly by
+numba's prange; the other rows are zero), read each neighbor once, stop at the end of a list and
+are vectorised over the neighbors; they are written for three dimensions (2D
 arrays are padded with a zero third coordinate) and in float32. The neighbor build and the
 search for wall images are compiled here too. Compiled code is cached on disk under a name that
 carries a hash of the formulas' sources, so that an edited formula is compiled again.
@@ -84,15 +86,28 @@ def _formulas() -> tuple[dict, str]:
 
 
 @functools.cache
-def specialise(template, term, uniform: bool, vector: bool = False):
+def _tuple_sum(width: int):
+    """add(a, b) -> the componentwise sum of two tuples of ``width`` scalars, written out so that
+    a loop keeps a tensor term's running sum in registers."""
+    items = ", ".join(f"a[{k}] + b[{k}]" for k in range(width))
+    ns: dict = {}
+    exec(f"def add(a, b):\n    return ({items},)\n", ns)
+    return numba.njit(inline="always")(ns["add"])
+
+
+@functools.cache
+def specialise(template, term, uniform: bool, vector: bool = False, width: int = 0):
     """``template`` compiled with ``term`` (a registered formula) as its term, and UNIFORM
-    (Config.uniform_support) and VECTOR (a vector term) as constants: a parallel loop cached on
-    disk under the names of both and the hash of the formulas."""
+    (Config.uniform_support), VECTOR (a vector term) and WIDTH (the components of a tensor term)
+    as constants: a parallel loop cached on disk under the names of both and the hash of the
+    formulas."""
     compiled, digest = _formulas()
     ns = {**template.__globals__, **compiled, "term": compiled[term.__name__]}
-    ns.update(UNIFORM=uniform, VECTOR=vector)
+    ns.update(UNIFORM=uniform, VECTOR=vector, WIDTH=width, ZERO=(_F(0.0),) * width)
+    ns.update(add=_tuple_sum(width) if width else None)
     fn = types.FunctionType(template.__code__, ns, template.__name__)
     kind = ("uniform" if uniform else "mixed") + ("_vector" if vector else "")
+    kind += f"_width{width}" if width else ""
     fn.__qualname__ = f"{template.__name__}_{term.__name__}_{kind}_{digest}"
     return numba.njit(parallel=True, **_JIT)(fn)
 
@@ -164,11 +179,13 @@ def _scatter(out, row, per_row):
     return out
 
 
-def neighbor_scalar_sum(x, v, kc, nbr, side, coef, include_self):
-    """[C] Σ_j term(i, j, r2, vx, w, f, hbar, side, coef) over each list (and j = i at r = 0)."""
+def neighbor_scalar_sum(x, v, kc, nbr, rows, side, coef, include_self):
+    """[C] Σ_j term(i, j, r2, vx, w, f, hbar, side, coef) over the list of each particle i of
+    ``rows`` (and j = i at r = 0); zero on the other rows."""
     n = x.shape[0]
-    out = np.empty(n, _F)
-    for i in numba.prange(n):
+    out = np.zeros(n, _F)
+    for t in numba.prange(rows.shape[0]):
+        i = rows[t]
         total = _F(0.0)
         for k in range(_list_length(nbr, i, n)):
             j = nbr[i, k]
@@ -181,12 +198,13 @@ def neighbor_scalar_sum(x, v, kc, nbr, side, coef, include_self):
     return out
 
 
-def neighbor_vector_sum(x, v, kc, nbr, side, coef, include_self):
+def neighbor_vector_sum(x, v, kc, nbr, rows, side, coef, include_self):
     """[C, 3] Σ_j (x_ij c_x + v_ij c_v), (c_x, c_v) = term(i, j, r2, vx, w, f, hbar, side,
     coef), over each list (``include_self`` is not used: the pair vectors vanish at j = i)."""
     n = x.shape[0]
-    out = np.empty((n, 3), _F)
-    for i in numba.prange(n):
+    out = np.zeros((n, 3), _F)
+    for t in numba.prange(rows.shape[0]):
+        i = rows[t]
         a0 = a1 = a2 = _F(0.0)
         for k in range(_list_length(nbr, i, n)):
             j = nbr[i, k]
@@ -199,16 +217,16 @@ def neighbor_vector_sum(x, v, kc, nbr, side, coef, include_self):
     return out
 
 
-def image_sum(x, kc, nbr, row, flip, wall, side, coef, up):
+def image_sum(x, kc, nbr, wanted, row, flip, wall, side, coef, up):
     """[C, 1] Σ over the image rows m of c = term(i, j', r2, w, f, hbar, z_j, z_j', side, coef)
     for j' the reflections (``reflect``, across the faces of row m) of i and of its neighbors j;
-    [C, 3] Σ x_ij' c under VECTOR."""
+    [C, 3] Σ x_ij' c under VECTOR; the rows of particles not ``wanted`` are left out."""
     n = x.shape[0]
     width = 3 if VECTOR else 1
     per_row = np.zeros((row.shape[0], width), _F)
     for m in numba.prange(row.shape[0]):
         i = row[m]
-        if i >= n:
+        if i >= n or not wanted[i]:
             continue
         a0 = a1 = a2 = _F(0.0)
         for k in range(-1, _list_length(nbr, i, n)):
@@ -229,11 +247,52 @@ def image_sum(x, kc, nbr, row, flip, wall, side, coef, up):
     return _scatter(np.zeros((n, width), _F), row, per_row)
 
 
-def wall_sum(x, v, side, coef, walls, dim):
+def neighbor_tensor_sum(x, kc, nbr, rows, side, coef):
+    """[C, WIDTH] Σ_j term(i, j, x_ij (3), r2, w, f, hbar, side, coef), a tensor term's WIDTH
+    components, over each list (the pair vectors of the component form vanish at j = i)."""
+    n = x.shape[0]
+    out = np.zeros((n, WIDTH), _F)
+    for t in numba.prange(rows.shape[0]):
+        i = rows[t]
+        total = ZERO
+        for k in range(_list_length(nbr, i, n)):
+            j = nbr[i, k]
+            dx0, dx1, dx2, _, _, _, r2, _, w, f, hbar = _pair(x, x, kc, i, j, UNIFORM)
+            total = add(total, term(i, j, dx0, dx1, dx2, r2, w, f, hbar, side, coef))
+        for a in range(WIDTH):
+            out[i, a] = total[a]
+    return out
+
+
+def image_tensor_sum(x, kc, nbr, wanted, row, flip, wall, side, coef, up):
+    """[C, WIDTH] Σ over the image rows m of term(i, j', x_ij' (3), r2, w, f, hbar, z_j, z_j',
+    flip_m (3), side, coef) for j' the reflections of i and of its neighbors j (``image_sum``)."""
+    n = x.shape[0]
+    per_row = np.zeros((row.shape[0], WIDTH), _F)
+    for m in numba.prange(row.shape[0]):
+        i = row[m]
+        if i >= n or not wanted[i]:
+            continue
+        total = ZERO
+        for k in range(-1, _list_length(nbr, i, n)):
+            j = i if k < 0 else nbr[i, k]
+            dx0, dx1, dx2, r2, w, f, hbar, z_j, z_im = _image(
+                x, kc, flip, wall, m, i, j, UNIFORM, up
+            )
+            t = term(i, j, dx0, dx1, dx2, r2, w, f, hbar, z_j, z_im,
+                     flip[m, 0], flip[m, 1], flip[m, 2], side, coef)  # fmt: skip
+            total = add(total, t)
+        for a in range(WIDTH):
+            per_row[m, a] = total[a]
+    return _scatter(np.zeros((n, WIDTH), _F), row, per_row)
+
+
+def wall_sum(x, v, rows, side, coef, walls, dim):
     """[C, 3] term(i, a, x, v, side, coef, walls) for every particle i and axis a < dim."""
     n = x.shape[0]
     out = np.zeros((n, 3), _F)
-    for i in numba.prange(n):
+    for t in numba.prange(rows.shape[0]):
+        i = rows[t]
         for a in range(dim):
             out[i, a] = term(i, a, x, v, side, coef, walls)
     return out
@@ -241,10 +300,11 @@ def wall_sum(x, v, side, coef, walls, dim):
 
 def run_terms(terms, inputs, lists, kc, cfg, vector: bool):
     """Σ of the ``terms`` (``jaxsand.backends.Term``) by the compiled loops, called from jitted
-    code through ``jax.pure_callback``: [C] or, with ``vector``, [C, d]. inputs, lists: the
-    PassInputs and PassLists of ``jaxsand.sph.pairs.pair_pass``; kc [C, 3] the kernel factors
-    (h, c_w, c_f) of every particle."""
+    code through ``jax.pure_callback``: [C], with ``vector`` [C, d], of tensor terms [C, width].
+    inputs, lists: the PassInputs and PassLists of ``jaxsand.sph.pairs.pair_pass``; kc [C, 3] the
+    kernel factors (h, c_w, c_f) of every particle."""
     dim, uniform, up = cfg.dim, cfg.uniform_support, cfg.dim - 1
+    width = terms[0].width
     loops = []
     for t in terms:
         template = {
@@ -254,7 +314,9 @@ def run_terms(terms, inputs, lists, kc, cfg, vector: bool):
             ("images", True): image_sum,
             ("walls", True): wall_sum,
         }[t.loop, t.vector]
-        loops.append((t, specialise(template, t.fn, uniform, t.vector)))
+        if width:
+            template = {"neighbors": neighbor_tensor_sum, "images": image_tensor_sum}[t.loop]
+        loops.append((t, specialise(template, t.fn, uniform, t.vector, width)))
 
     def host(inputs, lists, kc):
         x = as3(inputs.x)
@@ -263,23 +325,29 @@ def run_terms(terms, inputs, lists, kc, cfg, vector: bool):
         side = type(inputs.side)(*[np.asarray(a) for a in inputs.side])
         coef = type(inputs.coef)(*[_F(c) for c in inputs.coef])
         nbr = np.asarray(lists.nbr)
+        n = x.shape[0]
+        wanted = np.ones(n, np.bool_) if lists.rows is None else np.asarray(lists.rows)
+        rows = np.flatnonzero(wanted)  # the loops share the wanted rows out evenly
         total = None
         with _LOCK:
             for t, loop in loops:
-                if t.loop == "neighbors":
-                    out = loop(x, v, kc, nbr, side, coef, t.include_self)
+                if t.loop == "neighbors" and width:
+                    out = loop(x, kc, nbr, rows, side, coef)
+                elif t.loop == "neighbors":
+                    out = loop(x, v, kc, nbr, rows, side, coef, t.include_self)
                 elif t.loop == "images":
                     im = lists.images
                     flip = as3(np.asarray(im.flip).astype(_F))
-                    out = loop(x, kc, nbr, np.asarray(im.row), flip, as3(im.wall), side, coef, up)
-                    out = out if t.vector else out[:, 0]
+                    row = np.asarray(im.row)
+                    out = loop(x, kc, nbr, wanted, row, flip, as3(im.wall), side, coef, up)
+                    out = out if t.vector or width else out[:, 0]
                 else:
                     walls = type(lists.walls)(*[np.asarray(a, _F) for a in lists.walls])
-                    out = loop(x, v, side, coef, walls, dim)
+                    out = loop(x, v, rows, side, coef, walls, dim)
                 total = out if total is None else total + out
         return total[:, :dim] if vector else total
 
-    shape = inputs.x.shape if vector else inputs.x.shape[:1]
+    shape = inputs.x.shape if vector else inputs.x.shape[:1] + ((width,) if width else ())
     out = jax.ShapeDtypeStruct(shape, inputs.x.dtype)
     return jax.pure_callback(host, out, inputs, lists, kc, vmap_method="sequential")
 

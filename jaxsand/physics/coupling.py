@@ -84,7 +84,7 @@ def water_force_on_sand(state: State, nbr, rho, p, params: Params, cfg: Config) 
     sand = state.kind == SAND
     water_mass = jnp.where(state.kind == WATER, state.mass, 0.0)
     rho_safe = jnp.where(state.alive & (rho > 0), rho, 1.0)
-    acc = pair_acceleration(state, nbr, rho_safe, p, water_mass, params, cfg)
+    acc = pair_acceleration(state, nbr, rho_safe, p, water_mass, params, cfg, rows=sand)
     return jnp.where(sand[:, None], state.mass[:, None] * acc, 0.0)
 
 

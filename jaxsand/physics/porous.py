@@ -123,18 +123,15 @@ def pair_conductance(i, j, r2, f, hbar, side, coef):
 
 
 @formula
-def porous_flux_term(i, j, r2, vx, w, f, hbar, side, coef):
-    """The unlimited pair flux ṁ_ij into i (``porous_pair_flux``)."""
-    g = pair_conductance(i, j, r2, f, hbar, side, coef)
-    return porous_pair_flux(g, side.pot[i], side.pot[j], coef.rho_over_mu)
-
-
-@formula
-def porous_flux_size_term(i, j, r2, vx, w, f, hbar, side, coef):
-    """|ṁ_ij|: with Σ ṁ_ij it splits a particle's unlimited flow into its inflow and outflow."""
+def porous_flow_term(i, j, x0, x1, x2, r2, w, f, hbar, side, coef):
+    """The unlimited pair flux ṁ_ij into i (``porous_pair_flux``) as its inflow max(ṁ_ij, 0) and
+    its outflow max(−ṁ_ij, 0) (sums of non-negative parts: a particle that gives anything has an
+    outflow above zero), and (ρ_w/μ) G_ij (summed over j and times ∂Φ_i/∂m_f,i, the rate of the
+    explicit diffusion at i, whose product with Δt must stay below one for eq. (30) to be
+    stable): a tensor term of three components."""
     g = pair_conductance(i, j, r2, f, hbar, side, coef)
     q = porous_pair_flux(g, side.pot[i], side.pot[j], coef.rho_over_mu)
-    return maximum(q, -q)
+    return maximum(q, F(0.0)), maximum(-q, F(0.0)), coef.rho_over_mu * g
 
 
 @formula
@@ -146,23 +143,14 @@ def porous_transfer_term(i, j, r2, vx, w, f, hbar, side, coef):
 
 
 @formula
-def porous_rate_term(i, j, r2, vx, w, f, hbar, side, coef):
-    """(ρ_w/μ) G_ij: summed over j and times ∂Φ_i/∂m_f,i it is the rate of the explicit
-    diffusion at i, whose product with Δt must stay below one for eq. (30) to be stable."""
-    return coef.rho_over_mu * pair_conductance(i, j, r2, f, hbar, side, coef)
-
-
-@formula
 def sand_colour_gradient_term(i, j, r2, vx, w, f, hbar, side, coef):
     """∇c_i = Σ_j V_j ∇W̄_ij over the sand neighbors (c the sand's colour field), pointing into
     the sand; (c_x, c_v) with the contribution x_ij c_x."""
     return side.sand[j] * side.vol[j] * f, f * F(0.0)
 
 
-flux_pass = pair_pass(Term("neighbors", porous_flux_term))
-flux_size_pass = pair_pass(Term("neighbors", porous_flux_size_term))
+flow_pass = pair_pass(Term("neighbors", porous_flow_term, width=3))
 transfer_pass = pair_pass(Term("neighbors", porous_transfer_term))
-rate_pass = pair_pass(Term("neighbors", porous_rate_term))
 colour_gradient_pass = pair_pass(Term("neighbors", sand_colour_gradient_term, vector=True))
 
 
@@ -229,7 +217,8 @@ class PorousFields(NamedTuple):
     """The porous state of every slot at the start of a step (zero off sand unless said):
     vol [C] (V), capacity [C] (ρ_w φ V of the packing), fill [C] (s*, ``pore_fill``),
     saturation [C] (s), pore_pressure [C] (p), pot [C] (Φ, also on water), surface [C] bool
-    (sand at a free surface)."""
+    (sand at a free surface), near [C] bool (sand, and the particles with sand within their
+    support: the rows the exchange can change)."""
 
     vol: jnp.ndarray
     capacity: jnp.ndarray
@@ -238,6 +227,7 @@ class PorousFields(NamedTuple):
     pore_pressure: jnp.ndarray
     pot: jnp.ndarray
     surface: jnp.ndarray
+    near: jnp.ndarray
 
 
 def porous_fields(state: State, nbr, params: Params, cfg: Config) -> PorousFields:
@@ -260,7 +250,8 @@ def porous_fields(state: State, nbr, params: Params, cfg: Config) -> PorousField
     pot_water = flow_potential(0.0, 0.0, rho_w, params.gravity, z)
     pot = jnp.where(sand, pot_sand, jnp.where(water, pot_water, 0.0))
     surface = sand & (rho_sand < SURFACE_DENSITY * sp.density)
-    return PorousFields(vol, capacity, fill, s, p, pot, surface)
+    near = sand | (state.alive & (rho_sand > 0.0))
+    return PorousFields(vol, capacity, fill, s, p, pot, surface, near)
 
 
 class Exchange(NamedTuple):
@@ -292,14 +283,11 @@ def exchange(state: State, nbr, fields: PorousFields, params: Params, cfg: Confi
     coef = PorousCoefficients(
         params.sand.permeability, params.water.density / params.water.viscosity
     )
-    lists = PassLists(nbr)
+    lists = PassLists(nbr, rows=fields.near)  # no flux elsewhere
     h = safe_support(state)
-    net = flux_pass(PassInputs(state.x, None, h, side, coef), lists, cfg)
-    size = flux_size_pass(PassInputs(state.x, None, h, side, coef), lists, cfg)
-    outflow, inflow = 0.5 * (size - net), 0.5 * (size + net)
+    inflow, outflow, rate = flow_pass(PassInputs(state.x, None, h, side, coef), lists, cfg).T
     side = side._replace(give=_share(held, dt * outflow), take=_share(room, dt * inflow))
     dm = dt * transfer_pass(PassInputs(state.x, None, h, side, coef), lists, cfg)
-    rate = rate_pass(PassInputs(state.x, None, h, side, coef), lists, cfg)
     sp = params.sand
     stiffness = (sp.capillary_pressure + PORE_GAMMA * sp.pore_modulus) / jnp.where(
         sand, fields.capacity, 1.0

@@ -25,7 +25,7 @@ from ..core.params import Config, Params
 from ..core.state import SAND, WATER, State
 from ..core.sweep import shared_over_sweep
 from ..sph.kernels import ETA2
-from ..sph.pairs import neighbor_sum, pair_pass
+from ..sph.pairs import pair_pass
 
 
 def safe_support(state: State) -> jnp.ndarray:
@@ -223,6 +223,7 @@ acceleration_pass = pair_pass(
     Term("walls", wall_viscosity_term, vector=True),
 )
 image_pressure_pass = pair_pass(Term("images", image_pressure_term, vector=True))
+pair_acceleration_pass = pair_pass(Term("neighbors", water_pair_term, vector=True))
 
 
 def density(state: State, nbr, images: Images, params: Params, cfg: Config) -> jnp.ndarray:
@@ -239,21 +240,22 @@ def pressure(state: State, rho, params: Params, cfg: Config) -> jnp.ndarray:
 
 
 def water_acceleration(state: State, nbr, images: Images, rho, p, params: Params, cfg: Config):
-    """[C, d] acceleration of every particle from its neighbors (water and sand) by eqs. (4)–(5),
-    artificial viscosity and surface tension, from the pressure of the wall images and from the
-    walls' viscosity. rho, p [C]."""
+    """[C, d] acceleration of every water particle from its neighbors (water and sand) by eqs.
+    (4)–(5), artificial viscosity and surface tension, from the pressure of the wall images and
+    from the walls' viscosity (zero on the other rows). rho, p [C]."""
     side = water_side(safe_support(state), rho, p, state.mass)
     inputs = PassInputs(state.x, state.v, side.h, side, coefficients(params, cfg))
-    return acceleration_pass(inputs, PassLists(nbr, images, wall_geometry(cfg)), cfg)
+    lists = PassLists(nbr, images, wall_geometry(cfg), rows=state.kind == WATER)
+    return acceleration_pass(inputs, lists, cfg)
 
 
-def pair_acceleration(state: State, nbr, rho, p, mass_j, params: Params, cfg: Config):
+def pair_acceleration(state: State, nbr, rho, p, mass_j, params: Params, cfg: Config, rows=None):
     """[C, d] Σ_j of ``water_pair_term`` alone, with the masses ``mass_j`` [C] on the neighbor
-    side (the sand–water coupling reads it with water's masses only). JAX loops."""
+    side (the sand–water coupling reads it with water's masses only), at the particles ``rows``
+    [C] bool (None: all; zero elsewhere)."""
     side = water_side(safe_support(state), rho, p, mass_j)
-    return neighbor_sum(
-        water_pair_term, state.x, state.v, side.h, nbr, side, coefficients(params, cfg), cfg
-    )
+    inputs = PassInputs(state.x, state.v, side.h, side, coefficients(params, cfg))
+    return pair_acceleration_pass(inputs, PassLists(nbr, rows=rows), cfg)
 
 
 def image_pressure_acceleration(state: State, nbr, images: Images, rho, p, mass, params, cfg):

@@ -8,11 +8,16 @@ arrays ``side`` at i and j and returns a scalar, or (c_x, c_v) for the vector x_
 
 with r2 = |x_ij|², vx = v_ij·x_ij, (w, f, hbar) from ``kernels.pair_kernel`` and, for an image
 j' = R x_j of j across the walls of an image row, x_ij = x_i − R x_j and z the vertical
-coordinates of j and of its image. ``neighbor_sum`` and ``image_sum`` are the JAX loops;
-``jaxsand.backends.compiled`` holds the same loops compiled, calling the same terms.
+coordinates of j and of its image. A tensor term (the component form, ``Term.width``) reads the
+pair vector by its components, always three (the third zero in 2D), and returns a tuple of width
+scalars, a row of the pass's [C, width] outcome:
 
-``pair_sum`` is the older form for sums whose pair terms are tensors (the sand stage): it maps a
-function of row-aligned pytrees over the neighbor slots.
+    term(i, j, x0, x1, x2, r2, w, f, hbar, side, coef)                                neighbors
+    term(i, j, x0, x1, x2, r2, w, f, hbar, z_j, z_image, fl0, fl1, fl2, side, coef)   images
+
+with fl the axes the image row reflects (1.0 / 0.0). ``neighbor_sum`` and ``image_sum`` are the
+JAX loops; ``jaxsand.backends.compiled`` holds the same loops compiled, calling the same terms.
+
 """
 
 from __future__ import annotations
@@ -75,6 +80,13 @@ def _assemble(out, x_ij, v_ij):
     return out
 
 
+def components(a: jnp.ndarray) -> tuple:
+    """The three components of vectors a [.., d], as the component form reads them (zeros past
+    d)."""
+    zero = jnp.zeros_like(a[..., 0])
+    return tuple(a[..., k] if k < a.shape[-1] else zero for k in range(3))
+
+
 def _columns(fn, cols, mode: str):
     """Σ over the columns of cols [R, K] of fn(col) ([R] indices -> [R, ...]): a scan over
     the K columns, or all at once ("dense")."""
@@ -86,11 +98,12 @@ def _columns(fn, cols, mode: str):
     return acc
 
 
-def neighbor_sum(term, x, v, h, nbr, side, coef, cfg, include_self: bool = False):
+def neighbor_sum(term, x, v, h, nbr, side, coef, cfg, include_self: bool = False, width=0):
     """Σ_j term(i, j, ...) over each particle's neighbor list (and j = i, at r = 0, with
     ``include_self``). x, v [C, d] (v is read only through vx); h [C] supports
     (``safe_support``); nbr [C, K] (C in empty slots); side a NamedTuple of [C] arrays; coef a
-    NamedTuple of scalars. Returns [C] or [C, d] as the term is a scalar or a vector term."""
+    NamedTuple of scalars. Returns [C] or [C, d] as the term is a scalar or a vector term, and
+    [C, width] for a tensor term of ``width`` components."""
     c = x.shape[0]
     ks = kernel_side(h, cfg)
     xp, vp, sp = pad(x, FAR), pad(v, 0.0), _pad_side(side)
@@ -103,6 +116,9 @@ def neighbor_sum(term, x, v, h, nbr, side, coef, cfg, include_self: bool = False
         r2 = jnp.sum(x_ij * x_ij, axis=-1)
         vx = jnp.sum(v_ij * x_ij, axis=-1)
         w, f, hbar = _kernel(pair_distance(r2), ks, ii, j, cfg.uniform_support)
+        if width:
+            out = term(ii, j, *components(x_ij), r2, w, f, hbar, sp, coef)
+            return jnp.stack(out, axis=-1)
         return _assemble(term(ii, j, r2, vx, w, f, hbar, sp, coef), x_ij, v_ij)
 
     total = _columns(contribution, nbr, cfg.pair_sum)
@@ -120,10 +136,11 @@ def reflect(y, flip, wall):
     return flip * (F(2.0) * wall - y) + (F(1.0) - flip) * y
 
 
-def image_sum(term, x, h, nbr, images, side, coef, cfg, vector: bool = False):
+def image_sum(term, x, h, nbr, images, side, coef, cfg, vector: bool = False, width: int = 0):
     """Σ over the wall-image rows of ``images`` of term(i, j', ...) for j' the images of i and of
     its neighbors, added into the rows of the particles. x [C, d]; h [C]; nbr [C, K]; side, coef
-    as in ``neighbor_sum``. Returns [C], or with ``vector`` [C, d]: Σ x_ij' c_x."""
+    as in ``neighbor_sum``. Returns [C], with ``vector`` [C, d]: Σ x_ij' c_x, and for a tensor
+    term of ``width`` components [C, width]."""
     c = x.shape[0]
     up = cfg.dim - 1
     ks = kernel_side(h, cfg)
@@ -141,99 +158,17 @@ def image_sum(term, x, h, nbr, images, side, coef, cfg, vector: bool = False):
         x_ij = xp[ii] - image
         r2 = jnp.sum(x_ij * x_ij, axis=-1)
         w, f, hbar = _kernel(pair_distance(r2), ks, ii, j, cfg.uniform_support)
-        out = term(ii, j, r2, w, f, hbar, xp[j][..., up], image[..., up], sp, coef)
+        z_j, z_image = xp[j][..., up], image[..., up]
+        if width:
+            fl = jnp.broadcast_to(fl, x_ij.shape)
+            out = term(ii, j, *components(x_ij), r2, w, f, hbar, z_j, z_image,
+                       *components(fl), sp, coef)  # fmt: skip
+            return jnp.stack(out, axis=-1)
+        out = term(ii, j, r2, w, f, hbar, z_j, z_image, sp, coef)
         return out[..., None] * x_ij if vector else out
 
     total = _columns(contribution, cols, cfg.pair_sum)
     return jnp.zeros((c + 1,) + total.shape[1:], total.dtype).at[rows].add(total)[:c]
-
-
-def image_geometric_sum(fn, x, h, own, other, nbr, images, cfg):
-    """Σ over the wall-image rows of ``images`` of fn(g, own_i, other_j, flip) for the images
-    j' = R x_j of i and of its neighbors j, added into the rows of the particles i; g the ``Pair``
-    of x_i and R x_j, flip [.., d] the axes the row reflects (1.0 / 0.0), so that fn can reflect
-    the tensors it carries. x [C, d]; h [C]; own, other pytrees of [C, ...] arrays (other padded
-    with zeros: fn proportional to a field of other adds nothing on empty slots); nbr [C, K];
-    images ``boundary.images.Images``."""
-    c = x.shape[0]
-    rows = images.row
-    cols = jnp.concatenate([rows[:, None], pad(nbr, c)[rows]], axis=1)  # the particle first
-    xp, hp = pad(x, FAR), pad(h, 1.0)
-    own_r = (xp[rows], hp[rows], jax.tree.map(lambda a: pad(a, 0.0)[rows], own))
-    own_r = own_r + (images.flip.astype(x.dtype), images.wall)
-    other_p = (xp, hp, jax.tree.map(lambda a: pad(a, 0.0), other))
-
-    def term(o, t):
-        (x_i, h_i, own_i, flip, wall), (x_j, h_j, other_j) = o, t
-        image = reflect(x_j, flip, wall)
-        return fn(pair_geometry(x_i, image, h_i, h_j, cfg), own_i, other_j, flip)
-
-    total = pair_sum(term, cols, own_r, other_p, cfg.pair_sum)
-    return jax.tree.map(
-        lambda t: jnp.zeros((c + 1,) + t.shape[1:], t.dtype).at[rows].add(t)[:c], total
-    )
-
-
-def pair_sum(fn, nbr: jnp.ndarray, own, other, mode: str = "scan"):
-    """Σ_j fn(own_i, other_j) over each particle's neighbor list.
-
-    nbr [R, K]; ``own`` a pytree of [R, ...] arrays; ``other`` a pytree of [C+1, ...] arrays
-    padded with ``pad`` so that empty slots (index C) contribute zero. ``fn`` maps row-aligned
-    pytrees of [R, ...] (or [R, K, ...]) arrays to a pytree of contributions. ``mode="scan"``
-    loops over the K slots (less memory traffic on CPU); ``"dense"`` gathers all pairs at once.
-    """
-    if mode == "dense":
-        oth = jax.tree.map(lambda a: a[nbr], other)
-        own_b = jax.tree.map(lambda a: a[:, None], own)
-        return jax.tree.map(lambda a: jnp.sum(a, axis=1), fn(own_b, oth))
-
-    def body(acc, col):
-        oth = jax.tree.map(lambda a: a[col], other)
-        return jax.tree.map(jnp.add, acc, fn(own, oth)), None
-
-    col0 = jax.tree.map(
-        lambda a: jax.ShapeDtypeStruct((nbr.shape[0],) + a.shape[1:], a.dtype), other
-    )
-    init = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(fn, own, col0))
-    acc, _ = jax.lax.scan(body, init, nbr.T)
-    return acc
-
-
-def geometric_sum(fn, x, h, own, other, nbr, cfg):
-    """Σ_j fn(g, own_i, other_j) over each particle's neighbor list, with g the ``Pair`` of i and
-    j. x [C, d]; h [C] supports; own, other pytrees of [C, ...] arrays (other is padded here with
-    zeros, so empty slots contribute nothing where fn is proportional to a field of other);
-    nbr [C, K]."""
-    other_p = jax.tree.map(lambda a: pad(a, 0.0), other)
-
-    def term(o, t):
-        (x_i, h_i, own_i), (x_j, h_j, other_j) = o, t
-        return fn(pair_geometry(x_i, x_j, h_i, h_j, cfg), own_i, other_j)
-
-    return pair_sum(term, nbr, (x, h, own), (pad(x, FAR), pad(h, 1.0), other_p), cfg.pair_sum)
-
-
-class Pair(NamedTuple):
-    """Geometry of a pair, row-aligned: x_ij [.., d], r² [..], W̄, F̄ (∇W̄ = F̄ x_ij), h̄ [..]."""
-
-    x_ij: jnp.ndarray
-    r2: jnp.ndarray
-    w: jnp.ndarray
-    f: jnp.ndarray
-    h: jnp.ndarray
-
-
-def pair_geometry(x_i, x_j, h_i, h_j, cfg) -> Pair:
-    """The Pair of x_i and x_j with supports h_i, h_j (ignored under Config.uniform_support)."""
-    x_ij = x_i - x_j
-    r2 = jnp.sum(x_ij * x_ij, axis=-1)
-    r = pair_distance(r2)
-    if cfg.uniform_support:
-        ks = (cfg.support, *factors(cfg.support, cfg.dim))
-        w, f, hbar = pair_kernel(r, *ks, *ks, True)
-        return Pair(x_ij=x_ij, r2=r2, w=w, f=f, h=jnp.full_like(r2, hbar))
-    w, f, hbar = pair_kernel(r, h_i, *factors(h_i, cfg.dim), h_j, *factors(h_j, cfg.dim), False)
-    return Pair(x_ij=x_ij, r2=r2, w=w, f=f, h=hbar)
 
 
 def wall_sum(term, x, v, side, coef, walls):
@@ -252,13 +187,19 @@ def _reference(terms: tuple[Term, ...]):
         total = None
         for t in terms:
             if t.loop == "neighbors":
-                out = neighbor_sum(t.fn, x, v, h, lists.nbr, side, coef, cfg, t.include_self)
+                out = neighbor_sum(
+                    t.fn, x, v, h, lists.nbr, side, coef, cfg, t.include_self, t.width
+                )
             elif t.loop == "images":
-                out = image_sum(t.fn, x, h, lists.nbr, lists.images, side, coef, cfg, t.vector)
+                out = image_sum(
+                    t.fn, x, h, lists.nbr, lists.images, side, coef, cfg, t.vector, t.width
+                )
             else:
                 out = wall_sum(t.fn, x, v, side, coef, lists.walls)
             total = out if total is None else total + out
-        return total
+        if lists.rows is None:
+            return total
+        return jnp.where(lists.rows.reshape((-1,) + (1,) * (total.ndim - 1)), total, 0.0)
 
     return run
 
@@ -275,9 +216,10 @@ def pair_pass(*terms: Term):
     """A pass: the sum of ``terms`` (``jaxsand.backends.Term``), ``f(PassInputs, PassLists, cfg)``
     -> [C] or [C, d], run by the compiled loops or by these JAX loops as the Config's backend says
     (``jaxsand.backends.compiled_pass``)."""
-    vector = terms[0].vector
-    if any(t.vector != vector for t in terms):
-        raise ValueError("the terms of one pass are all scalar or all vector terms")
+    vector, width = terms[0].vector, terms[0].width
+    if any(t.vector != vector or t.width != width for t in terms):
+        raise ValueError("the terms of one pass are all scalar, all vector or all tensor terms "
+                         "of one width")  # fmt: skip
 
     def forward(inputs, lists, cfg):
         kc = kernel_rows(inputs.h, cfg)

@@ -26,6 +26,33 @@ def det(a: jnp.ndarray) -> jnp.ndarray:
     )
 
 
+def matmul(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
+    """a @ b for [..., n, m] and [..., m, p] as a sum of products, which XLA fuses with what
+    surrounds it (its batched dot of small matrices runs as a loop of tiny products on the CPU)."""
+    return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+
+
+def inverse(a: jnp.ndarray) -> jnp.ndarray:
+    """a⁻¹ of [..., d, d] (d = 2, 3) by the adjugate over the determinant (``det``); the caller
+    keeps a away from singular."""
+    if a.shape[-1] == 2:
+        adj = jnp.stack(
+            [jnp.stack([a[..., 1, 1], -a[..., 0, 1]], -1),
+             jnp.stack([-a[..., 1, 0], a[..., 0, 0]], -1)], -2,
+        )  # fmt: skip
+        return adj / det(a)[..., None, None]
+    rows = []
+    for r in range(3):
+        row = []
+        for c in range(3):  # adj[r, c] = cofactor of a[c, r]
+            i0, i1 = [k for k in range(3) if k != c]
+            j0, j1 = [k for k in range(3) if k != r]
+            minor = a[..., i0, j0] * a[..., i1, j1] - a[..., i0, j1] * a[..., i1, j0]
+            row.append(minor if (r + c) % 2 == 0 else -minor)
+        rows.append(jnp.stack(row, -1))
+    return jnp.stack(rows, -2) / det(a)[..., None, None]
+
+
 def safe_norm(sq: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     """(sqrt(sq), sq > TINY) with a double where, so that the gradient at sq = 0 is finite (0)."""
     pos = sq > TINY

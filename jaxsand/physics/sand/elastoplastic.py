@@ -25,14 +25,21 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ...backends import PassInputs, PassLists, Term
 from ...boundary.friction import floor_friction
 from ...boundary.images import Images
 from ...core.diagnostics import LAST, OR
+from ...core.formula import F, formula
 from ...core.params import Config, Params
 from ...core.state import SAND, State
-from ...sph.operators import correction_matrix, divergence_weight, gradient_pair, gradient_sums
-from ...sph.pairs import geometric_sum, image_geometric_sum
-from ...sph.tensor import safe_norm, trace
+from ...sph.operators import (
+    corrected_gradient,
+    divergence_pair,
+    divergence_weight,
+    symmetric_components,
+)
+from ...sph.pairs import components, pair_pass, reflect
+from ...sph.tensor import matmul, safe_norm, trace
 from ..pores import effective_stress_total, wet_cohesion, wet_density
 from ..water import artificial_viscosity_acceleration, inverse_r2
 
@@ -93,7 +100,7 @@ def jaumann_update(sigma, grad_v, bulk, shear, dt):
     omega = 0.5 * (grad_v - jnp.swapaxes(grad_v, -1, -2))
     vol = trace(eps)[..., None, None] * _eye3(sigma)
     rate = 2.0 * shear * (eps - vol / 3.0) + bulk * vol
-    rate = rate + omega @ sigma - sigma @ omega
+    rate = rate + matmul(omega, sigma) - matmul(sigma, omega)
     return sigma + dt * rate
 
 
@@ -146,6 +153,94 @@ def geostatic_stress(state: State, params: Params, cfg: Config) -> jnp.ndarray:
     return jnp.where(sand[:, None, None], sigma, 0.0)
 
 
+@formula
+def plastic_pair(i, j, x0, x1, x2, r2, f, hbar, a_xx, a_yy, a_zz, a_xy, a_xz, a_yz, u0, u1, u2,
+                 side, coef):  # fmt: skip
+    """MODEL.md 3.3b momentum, one pair: a_ij = m_j (A_i + A_j − Π_ij I) ∇W̄_ij with A = σ/ρ²
+    (``operators.divergence_pair``) and Π_ij Monaghan's artificial viscosity with the sand's α and
+    its elastic wave speed (``water.artificial_viscosity_acceleration``). j's tensor A_j (six
+    components) and velocity u come in as arguments, so that a wall image passes its mirrored
+    ones. Returns the three components of a_ij."""
+    m_j = side.mass[j]
+    vx = (side.v0[i] - u0) * x0 + (side.v1[i] - u1) * x1 + (side.v2[i] - u2) * x2
+    inv_r2 = inverse_r2(r2, hbar)
+    av = artificial_viscosity_acceleration(
+        f, hbar, vx, inv_r2, m_j, side.inv_rho[i], side.inv_rho[j], coef.alpha, coef.wave_speed
+    )
+    s0, s1, s2 = divergence_pair(
+        divergence_weight(m_j, f),
+        side.a_xx[i] + a_xx,
+        side.a_yy[i] + a_yy,
+        side.a_zz[i] + a_zz,
+        side.a_xy[i] + a_xy,
+        side.a_xz[i] + a_xz,
+        side.a_yz[i] + a_yz,
+        x0, x1, x2,
+    )  # fmt: skip
+    return s0 + av * x0, s1 + av * x1, s2 + av * x2
+
+
+@formula
+def stress_term(i, j, x0, x1, x2, r2, w, f, hbar, side, coef):
+    """``plastic_pair`` of sand neighbor j of i."""
+    return plastic_pair(
+        i, j, x0, x1, x2, r2, f, hbar,
+        side.a_xx[j], side.a_yy[j], side.a_zz[j], side.a_xy[j], side.a_xz[j], side.a_yz[j],
+        side.v0[j], side.v1[j], side.v2[j], side, coef,
+    )  # fmt: skip
+
+
+@formula
+def image_stress_term(i, j, x0, x1, x2, r2, w, f, hbar, z_j, z_image, fl0, fl1, fl2, side,
+                      coef):  # fmt: skip
+    """``plastic_pair`` of the wall image j' = R x_j of sand neighbor j: the image carries the
+    mirrored tensor R A_j R, continued hydrostatically to where it sits, + g (z' − z_j)/ρ_j I
+    (free-slip walls that hold a column at rest right down to the floor, as
+    ``boundary.walls.image_pressure`` does for water), and the mirrored velocity R v_j
+    (R = diag(1 − 2 fl))."""
+    zero = F(0.0)
+    lift = coef.gravity * (z_image - z_j) * side.inv_rho[j]
+    s0, s1, s2 = F(1.0) - F(2.0) * fl0, F(1.0) - F(2.0) * fl1, F(1.0) - F(2.0) * fl2
+    return plastic_pair(
+        i, j, x0, x1, x2, r2, f, hbar,
+        side.a_xx[j] + lift, side.a_yy[j] + lift, side.a_zz[j] + lift,
+        s0 * s1 * side.a_xy[j], s0 * s2 * side.a_xz[j], s1 * s2 * side.a_yz[j],
+        reflect(side.v0[j], fl0, zero), reflect(side.v1[j], fl1, zero),
+        reflect(side.v2[j], fl2, zero), side, coef,
+    )  # fmt: skip
+
+
+class StressSide(NamedTuple):
+    """Per-particle scalars of the momentum balance, [C] each: the wet mass (zero off sand), the
+    components of A = σ/ρ² (``operators.SYMMETRIC``; zero off sand), the velocity v0, v1, v2 and
+    inv_rho = 1/ρ."""
+
+    mass: jnp.ndarray
+    a_xx: jnp.ndarray
+    a_yy: jnp.ndarray
+    a_zz: jnp.ndarray
+    a_xy: jnp.ndarray
+    a_xz: jnp.ndarray
+    a_yz: jnp.ndarray
+    v0: jnp.ndarray
+    v1: jnp.ndarray
+    v2: jnp.ndarray
+    inv_rho: jnp.ndarray
+
+
+class StressCoefficients(NamedTuple):
+    """The traced constants of the momentum balance: the sand's artificial viscosity α, its
+    elastic wave speed (``wave_speed``) and gravity g."""
+
+    alpha: jnp.ndarray
+    wave_speed: jnp.ndarray
+    gravity: jnp.ndarray
+
+
+stress_pass = pair_pass(Term("neighbors", stress_term, width=3))
+image_stress_pass = pair_pass(Term("images", image_stress_term, width=3))
+
+
 class StressTerms(NamedTuple):
     """``stress_acceleration``'s outcome [C, d]: from the sand neighbors, and from the wall
     images (the walls' push, which also sets their Coulomb friction)."""
@@ -156,53 +251,29 @@ class StressTerms(NamedTuple):
 
 def stress_acceleration(state: State, nbr, images: Images, stress, params: Params, cfg: Config):
     """MODEL.md 3.3b momentum, a_i = Σ_j m_j (σ_i/ρ_i² + σ_j/ρ_j² − Π_ij I) ∇W̄_ij over the sand
-    neighbors j of each sand particle i (Π_ij Monaghan's artificial viscosity with the sand's α and
-    its elastic wave speed, ``water.artificial_viscosity_acceleration``; ρ = ρ_s0), and over their
-    wall images j' = R x_j, which carry the mirrored stress R σ_j R continued hydrostatically to
-    where the image sits, + ρ_s0 g (z' − z_j) I (free-slip walls that hold a column at rest
-    right down to the floor, as ``boundary.walls.image_pressure`` does for water), and the
-    mirrored velocity R v_j. Each pair force is antisymmetric: momentum is conserved.
-    stress [C, 3, 3] -> StressTerms.
+    neighbors j of each sand particle i (``stress_term``; ρ = ρ_s0) and over their wall images
+    (``image_stress_term``). Each pair force is antisymmetric: momentum is conserved.
+    stress [C, 3, 3] symmetric -> StressTerms.
 
     Wet sand (thesis eq. 31, ``pores.wet_density``): a particle carries its absorbed water,
     mass m + m_f and density ρ_s0 + m_f/V with V = m/ρ_s0 (ρ_s0 and m when dry)."""
-    d, up = cfg.dim, cfg.dim - 1
+    d = cfg.dim
     sand = state.kind == SAND
     rho_s = params.sand.density
     vol = jnp.where(sand, state.mass / rho_s, 1.0)
     inv_rho = 1.0 / jnp.where(sand, wet_density(rho_s, state.absorbed, vol), rho_s)
     a = jnp.where(sand[:, None, None], stress[:, :d, :d] * (inv_rho**2)[:, None, None], 0.0)
     m = jnp.where(sand, state.mass + state.absorbed, 0.0)
-    h = jnp.where(state.alive, state.h, 1.0)
-    z = state.x[:, up]
     sp = params.sand
-    c_s = wave_speed(sp.youngs_modulus, sp.poisson_ratio, rho_s)
-    alpha = sp.artificial_viscosity
-
-    def pair(g, a_i, v_i, ir_i, m_j, a_j, v_j, ir_j):
-        force = jnp.einsum("...ab,...b->...a", a_i + a_j, g.x_ij)
-        vx = jnp.sum((v_i - v_j) * g.x_ij, axis=-1)
-        av = artificial_viscosity_acceleration(
-            g.f, g.h, vx, inverse_r2(g.r2, g.h), m_j, ir_i, ir_j, alpha, c_s
-        )
-        return (divergence_weight(m_j, g.f)[..., None] * force) + av[..., None] * g.x_ij
-
-    def neighbor_term(g, own_i, other_j):
-        (a_i, v_i, ir_i), (m_j, a_j, v_j, _, ir_j) = own_i, other_j
-        return pair(g, a_i, v_i, ir_i, m_j, a_j, v_j, ir_j)
-
-    def image_term(g, own_i, other_j, flip):
-        (a_i, v_i, ir_i, z_i), (m_j, a_j, v_j, z_j, ir_j) = own_i, other_j
-        r = 1.0 - 2.0 * flip  # the reflection, diagonal
-        z_image = z_i - g.x_ij[..., up]
-        lift = params.gravity * (z_image - z_j) * ir_j
-        a_image = a_j * r[..., :, None] * r[..., None, :] + lift[..., None, None] * jnp.eye(d)
-        return pair(g, a_i, v_i, ir_i, m_j, a_image, v_j * r, ir_j)
-
-    other = (m, a, state.v, z, inv_rho)
-    acc = geometric_sum(neighbor_term, state.x, h, (a, state.v, inv_rho), other, nbr, cfg)
-    own = (a, state.v, inv_rho, z)
-    wall = image_geometric_sum(image_term, state.x, h, own, other, nbr, images, cfg)
+    side = StressSide(m, *symmetric_components(a), *components(state.v), inv_rho)
+    coef = StressCoefficients(
+        sp.artificial_viscosity,
+        wave_speed(sp.youngs_modulus, sp.poisson_ratio, rho_s),
+        jnp.asarray(params.gravity, state.x.dtype),
+    )
+    inputs = PassInputs(state.x, None, jnp.where(state.alive, state.h, 1.0), side, coef)
+    acc = stress_pass(inputs, PassLists(nbr, rows=sand), cfg)[:, :d]
+    wall = image_stress_pass(inputs, PassLists(nbr, images, rows=sand), cfg)[:, :d]
     keep = sand[:, None]
     return StressTerms(jnp.where(keep, acc, 0.0), jnp.where(keep, wall, 0.0))
 
@@ -219,14 +290,7 @@ def velocity_gradient(state: State, nbr, images: Images, v, params: Params, cfg:
     sand = state.kind == SAND
     vol = jnp.where(sand, state.mass / params.sand.density, 0.0)
     h = jnp.where(state.alive, state.h, 1.0)
-    g_raw, b = gradient_sums(state.x, v, h, vol, nbr, cfg)
-
-    def image_term(g, v_i, other_j, flip):
-        v_j, vol_j = other_j
-        return gradient_pair(g, v_i, v_j * (1.0 - 2.0 * flip), vol_j)
-
-    g_img, b_img = image_geometric_sum(image_term, state.x, h, v, (v, vol), nbr, images, cfg)
-    grad = (g_raw + g_img) @ correction_matrix(b + b_img)
+    grad = corrected_gradient(state.x, v, h, vol, nbr, cfg, images, rows=sand)
     return jnp.where(sand[:, None, None], grad, 0.0)
 
 

@@ -23,6 +23,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ...backends import PassInputs, PassLists, Term
 from ...boundary.friction import floor_friction
 from ...boundary.images import Images
 from ...core.context import Context, stage
@@ -33,8 +34,9 @@ from ...core.state import SAND, State
 from ...core.sweep import shared_over_sweep
 from ...sph.kernels import w as kernel_w
 from ...sph.operators import corrected_gradient, symmetric_divergence
-from ...sph.pairs import geometric_sum
+from ...sph.pairs import pair_pass
 from .. import water
+from ..water import pressure_acceleration
 from . import elastoplastic
 from .clusters import rigid_clusters
 from .law import (
@@ -56,7 +58,7 @@ def velocity_gradient(state: State, nbr, rho: jnp.ndarray, cfg: Config) -> jnp.n
     over the sand neighbors j of sand particles i. rho [C] -> [C, d, d], zero off sand."""
     sand = state.kind == SAND
     vol = jnp.where(sand, state.mass / jnp.where(sand & (rho > 0), rho, 1.0), 0.0)
-    grad_v = corrected_gradient(state.x, state.v, state.h, vol, nbr, cfg)
+    grad_v = corrected_gradient(state.x, state.v, state.h, vol, nbr, cfg, rows=sand)
     return jnp.where(sand[:, None, None], grad_v, 0.0)
 
 
@@ -70,7 +72,7 @@ def stress_divergence_acceleration(state: State, nbr, rho, sigma, cfg: Config) -
     rho_safe = jnp.where(sand & (rho > 0), rho, 1.0)
     s = jnp.where(sand[:, None, None], sigma / (rho_safe**2)[:, None, None], 0.0)
     m_sand = jnp.where(sand, state.mass, 0.0)
-    acc = symmetric_divergence(state.x, state.h, s, m_sand, nbr, cfg)
+    acc = symmetric_divergence(state.x, state.h, s, m_sand, nbr, cfg, rows=sand)
     return jnp.where(sand[:, None], acc, 0.0)
 
 
@@ -80,14 +82,37 @@ def shepard_weight(vol_j, w):
     return vol_j * w
 
 
+class ConfiningSide(NamedTuple):
+    """Per-particle scalars of ``pressure_term``, [C] each (zero off sand): mass, q = p/ρ²,
+    vol = m/ρ and the pressure p."""
+
+    mass: jnp.ndarray
+    q: jnp.ndarray
+    vol: jnp.ndarray
+    p: jnp.ndarray
+
+
+@formula
+def pressure_term(i, j, x0, x1, x2, r2, w, f, hbar, side, coef):
+    """``pressure_terms``'s pair: the pressure force (``water.pressure_acceleration``)
+    times x_ij (three components), and the Shepard numerator and weight of the confining
+    pressure (``shepard_weight``)."""
+    c = pressure_acceleration(f, side.q[i], side.q[j], side.mass[j])
+    weight = shepard_weight(side.vol[j], w)
+    return c * x0, c * x1, c * x2, weight * side.p[j], weight
+
+
+pressure_pass = pair_pass(Term("neighbors", pressure_term, width=5))
+
+
 class PressureTerms(NamedTuple):
-    """``pressure_acceleration``'s outcome: acceleration [C, d] and confining pressure [C]."""
+    """``pressure_terms``'s outcome: acceleration [C, d] and confining pressure [C]."""
 
     acceleration: jnp.ndarray
     confining: jnp.ndarray
 
 
-def pressure_acceleration(state: State, nbr, rho, p, cfg: Config) -> PressureTerms:
+def pressure_terms(state: State, nbr, rho, p, cfg: Config) -> PressureTerms:
     """The isotropic part of eqs. (19)–(20) and the confining pressure of the yield test, in one
     pass over the sand neighbors j of each sand particle i:
 
@@ -104,14 +129,9 @@ def pressure_acceleration(state: State, nbr, rho, p, cfg: Config) -> PressureTer
     m_sand = jnp.where(sand, state.mass, 0.0)
     vol = m_sand / rho_safe
     h = jnp.where(sand, state.h, 1.0)
-
-    def term(g, q_i, other_j):
-        m_j, q_j, vol_j, p_j = other_j
-        acc = water.pressure_acceleration(g.f, q_i, q_j, m_j)[..., None] * g.x_ij
-        weight = shepard_weight(vol_j, g.w)
-        return acc, weight * p_j, weight
-
-    acc, num, den = geometric_sum(term, state.x, h, q, (m_sand, q, vol, p), nbr, cfg)
+    inputs = PassInputs(state.x, None, h, ConfiningSide(m_sand, q, vol, p), ())
+    cols = pressure_pass(inputs, PassLists(nbr, rows=sand), cfg)
+    acc, num, den = cols[:, : cfg.dim], cols[:, 3], cols[:, 4]
     self_w = shepard_weight(vol, kernel_w(0.0, h, cfg.dim))
     den = den + self_w
     p_bar = (num + self_w * p) / jnp.where(den > 0, den, 1.0)
@@ -185,7 +205,7 @@ def sand_forces(state: State, nbr, images: Images, rho, a_other, params: Params,
     acceleration of the particles that is not sand–sand stress or the walls' pressure (gravity,
     damping, the sand–water coupling; only sand rows are read).
 
-      1. p (eq. 7) and, in one pass (``pressure_acceleration``), the pressure acceleration a_p and
+      1. p (eq. 7) and, in one pass (``pressure_terms``), the pressure acceleration a_p and
          the confining pressure p̄; a_p += the walls' pressure and a_other; the intermediate
          velocity v* = v + Δt a_p (the thesis: the pressure makes "the intermediate velocity field
          nearly incompressible"; Zhu & Bridson test after the pressure projection);
@@ -208,7 +228,7 @@ def sand_forces(state: State, nbr, images: Images, rho, a_other, params: Params,
 
     p = jnp.where(sand, sand_pressure(rho, params, cfg), 0.0)
     rho_s = jnp.where(sand & (rho > 0), rho, params.sand.density)
-    pt = pressure_acceleration(state, nbr, rho_s, p, cfg)
+    pt = pressure_terms(state, nbr, rho_s, p, cfg)
     m_sand = jnp.where(sand, state.mass, 0.0)
     a_wall = water.image_pressure_acceleration(state, nbr, images, rho_s, p, m_sand, params, cfg)
     a_wall = jnp.where(sand[:, None], a_wall, 0.0)
