@@ -8,12 +8,14 @@ of ``--chunk`` steps (neighbor rebuilds included as they fall) and print the med
 Then, on the same frozen sand state, one step of each material jitted alone (no rebuild), and the
 parts of the sand step, so that the ratio sand / water can be read with and without the rebuilds.
 
-    python benchmarks/sand_step.py                    # the default backend (compiled loops)
-    python benchmarks/sand_step.py --backend jax      # both materials on the JAX pair sums
-    python benchmarks/sand_step.py --spacing 0.02     # ~3,400 particles, a quick look
+    python benchmarks/sand_step.py                     # the default backend (compiled loops)
+    python benchmarks/sand_step.py --backend jax       # both materials on the JAX pair sums
+    python benchmarks/sand_step.py --model clusters    # the thesis's switch and rigid clusters
+    python benchmarks/sand_step.py --spacing 0.02      # ~3,400 particles, a quick look
 
-The compiled loops (``jaxsand.backends.compiled``) cover the neighbor build, the densities, the
-wall images and the water forces; sand's own pair terms are JAX code under every backend.
+The compiled loops (``jaxsand.backends.compiled``) run every pair pass of both materials: the
+neighbor build, the densities, the wall images, the water forces and the sand law's passes; the
+clusters model's cluster search is JAX code.
 """
 
 from __future__ import annotations
@@ -28,14 +30,14 @@ import numpy as np
 from timing import develop, timed_chunks
 
 from jaxsand import load_scene, pipeline
-from jaxsand.core.params import BACKENDS
+from jaxsand.core.params import BACKENDS, SAND_MODELS
 from jaxsand.core.state import SAND, WATER
 from jaxsand.physics import water
-from jaxsand.physics.sand import clusters, law, stage
+from jaxsand.physics.sand import clusters, elastoplastic, law, stage
 from jaxsand.sph import neighbors
 
 
-def column_scene(material: str, spacing: float, backend: str) -> dict:
+def column_scene(material: str, spacing: float, backend: str, model: str) -> dict:
     return {
         "name": f"bench_{material}_column_3d",
         "domain": {
@@ -45,7 +47,7 @@ def column_scene(material: str, spacing: float, backend: str) -> dict:
             "spacing": spacing,
         },
         "time": {"duration": 1.0, "frame_every": 0.1},
-        "sand": {"density": 1600.0, "friction_angle": 30.0, "cohesion": 0.0},
+        "sand": {"density": 1600.0, "friction_angle": 30.0, "cohesion": 0.0, "model": model},
         "body": [
             {
                 "material": material,
@@ -70,13 +72,17 @@ def timed(fn, *args, reps: int = 5) -> float:
     return 1e3 * float(np.median(times))
 
 
-def rollout(material: str, spacing: float, warmup: int, chunk: int, chunks: int, loop: str):
-    scene = load_scene(column_scene(material, spacing, loop))
+def rollout(material, spacing, warmup: int, chunk: int, chunks: int, loop: str, model: str):
+    scene = load_scene(column_scene(material, spacing, loop, model))
     params = scene.params
     sim, cfg, compile_s = develop(scene, chunk, warmup)
     (state, nbrs), ms, spread, diags = timed_chunks(sim, params, cfg, chunk, chunks)
     rebuilds = sum(int(d["neighbors"].rebuilds) for d in diags)
-    last = diags[-1]["sand"]
+    last = diags[-1].get("sand")
+    if model == "clusters" and last is not None:
+        sand_state = f"{int(last.n_rigid)} rigid in {int(last.n_clusters)} clusters"
+    else:
+        sand_state = "" if last is None else f"{int(last.n_yielding)} on the yield cone"
     return dict(
         scene=scene,
         cfg=cfg,
@@ -87,7 +93,7 @@ def rollout(material: str, spacing: float, warmup: int, chunk: int, chunks: int,
         ms=ms,
         spread=spread,
         rebuild_every=chunk * chunks / max(rebuilds, 1),
-        rigid=(int(last.n_rigid), int(last.n_clusters), int(last.cluster_rounds)),
+        sand_state=sand_state,
         compile_s=compile_s,
         t=(warmup + chunk * chunks) * cfg.dt,
     )
@@ -100,10 +106,12 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=20)
     ap.add_argument("--chunks", type=int, default=10)
     ap.add_argument("--backend", choices=BACKENDS, default="numba")
+    ap.add_argument("--model", choices=SAND_MODELS, default=SAND_MODELS[0])
     args = ap.parse_args()
-    print(f"jax {jax.__version__} on {jax.devices()[0].platform}, float32, {args.backend}")
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform}, float32, {args.backend}, "
+          f"sand model {args.model}")  # fmt: skip
     runs = {
-        m: rollout(m, args.spacing, args.warmup, args.chunk, args.chunks, args.backend)
+        m: rollout(m, args.spacing, args.warmup, args.chunk, args.chunks, args.backend, args.model)
         for m in ("sand", "water")
     }
     s, w = runs["sand"], runs["water"]
@@ -114,10 +122,7 @@ def main() -> None:
             f"| {m} | {r['particles']} | {r['K']} | {r['ms']:.0f} | {r['spread'][0]:.0f}–"
             f"{r['spread'][1]:.0f} | {r['rebuild_every']:.1f} steps | {r['t']:.3f} |"
         )
-    print(
-        f"sand / water, rollouts: {s['ms'] / w['ms']:.2f}; sand rigid {s['rigid'][0]} "
-        f"particles in {s['rigid'][1]} clusters ({s['rigid'][2]} rounds)"
-    )
+    print(f"sand / water, rollouts: {s['ms'] / w['ms']:.2f}; sand: {s['sand_state']}")
 
     # one step without rebuild on the same (developed) sand state, and its parts
     scene, state, nbrs, cfg = s["scene"], s["state"], s["nbrs"], s["cfg"]
@@ -135,17 +140,34 @@ def main() -> None:
     parts = {
         "density summation (both)": lambda q: water.density(q, nbr, images, params, cfg),
         "water force pass (water)": lambda q: water.water_acceleration(
-            q, nbr, images, rho, p, params, cfg
+            q._replace(kind=as_water.kind), nbr, images, rho, p, params, cfg
         ),
-        "sand stage (sand)": lambda q: stage.sand_forces(q, nbr, images, rho, a_other, params, cfg),
-        "  pressure + confining pressure": lambda q: stage.pressure_terms(q, nbr, rho, p, cfg),
-        "  velocity gradient (eq. 9)": lambda q: stage.velocity_gradient(q, nbr, rho, cfg),
-        "  stress divergence (eqs. 19-20)": lambda q: stage.stress_divergence_acceleration(
-            q, nbr, rho, sig, cfg
-        ),
-        "  rigid clusters": lambda q: clusters.rigid_clusters(q, nbr, rigid, cfg),
-        "neighbor rebuild (both)": lambda q: neighbors.build(q.x, q.alive, cfg),
     }
+    if args.model == "clusters":
+        parts |= {
+            "sand stage (sand)": lambda q: stage.sand_forces(
+                q, nbr, images, rho, a_other, params, cfg
+            ),
+            "  pressure + confining pressure": lambda q: stage.pressure_terms(q, nbr, rho, p, cfg),
+            "  velocity gradient (eq. 9)": lambda q: stage.velocity_gradient(q, nbr, rho, cfg),
+            "  stress divergence (eqs. 19-20)": lambda q: stage.stress_divergence_acceleration(
+                q, nbr, rho, sig, cfg
+            ),
+            "  rigid clusters": lambda q: clusters.rigid_clusters(q, nbr, rigid, cfg),
+        }
+    else:
+        parts |= {
+            "sand stage (sand)": lambda q: elastoplastic.elastoplastic_forces(
+                q, nbr, images, a_other, params, cfg
+            ),
+            "  momentum balance with the wall images": lambda q: elastoplastic.stress_acceleration(
+                q, nbr, images, q.stress, params, cfg
+            ),
+            "  velocity gradient with the wall images": lambda q: elastoplastic.velocity_gradient(
+                q, nbr, images, q.v, params, cfg
+            ),
+        }
+    parts["neighbor rebuild (both)"] = lambda q: neighbors.build(q.x, q.alive, cfg)
     print(
         f"one step, no rebuild: sand {t_sand:.0f} ms, water {t_water:.0f} ms, "
         f"ratio {t_sand / t_water:.2f}"

@@ -39,6 +39,7 @@ from ..core.errors import needed
 from ..core.formula import F, formula, maximum, minimum
 from ..core.params import Config, Params
 from ..core.state import SAND, WATER, State, allocate, place, release
+from ..core.sweep import shared_over_sweep
 from ..sph.pairs import FAR, pad, pair_pass
 from ..sph.tensor import safe_norm
 from .pores import (
@@ -53,6 +54,7 @@ from .pores import (
 )
 from .water import DensitySide, density_pass, inverse_r2, safe_support, wall_images
 
+FLOW_FLOOR = 1e-18  # [kg per step] wanted flows up to this are paid in full or not at all
 SURFACE_DENSITY = 0.9  # sand whose sand-only summation density is below this share of ρ_s0 is
 # at a free surface (a kernel support partly empty), where case C may emit a new particle
 
@@ -264,9 +266,12 @@ class Exchange(NamedTuple):
 
 
 def _share(have, want):
-    """min(1, have/want), 1 where nothing is wanted: the share of a wanted flow that is paid."""
-    ok = want > 0
-    return jnp.where(ok, jnp.minimum(have / jnp.where(ok, want, 1.0), 1.0), 1.0)
+    """min(1, have/want): the share of a wanted flow that is paid. A want at or below FLOW_FLOOR
+    is paid in full where ``have`` covers it and not at all where it does not, so that no value
+    or gradient divides by a vanishing want (1/want² overflows float32 below 1e-19)."""
+    ok = want > FLOW_FLOOR
+    ratio = jnp.minimum(have / jnp.where(ok, want, 1.0), 1.0)
+    return jnp.where(ok, ratio, jnp.where(have >= want, 1.0, 0.0))
 
 
 def exchange(state: State, nbr, fields: PorousFields, params: Params, cfg: Config) -> Exchange:
@@ -300,15 +305,30 @@ def exchange(state: State, nbr, fields: PorousFields, params: Params, cfg: Confi
     )
 
 
+def light_water(state: State, params: Params, cfg: Config) -> jnp.ndarray:
+    """[C] bool: the water particles lighter than PorousConfig.release_fraction of ρ_w Δx^d, which
+    ``hand_over`` releases."""
+    m_ref = params.water.density * cfg.spacing**cfg.dim
+    return (state.kind == WATER) & (state.mass < cfg.porous.release_fraction * m_ref)
+
+
+def emission_excess(state: State, fields: PorousFields, params: Params, cfg: Config):
+    """(excess [C], over [C] bool): what surface sand holds beyond its pore volume, and where that
+    is over PorousConfig.emit_fraction of ρ_w Δx^d (``emit`` emits there unless water is near)."""
+    sand = state.kind == SAND
+    m_ref = params.water.density * cfg.spacing**cfg.dim
+    excess = jnp.where(sand, state.absorbed - fields.capacity, 0.0)
+    return excess, fields.surface & (excess > cfg.porous.emit_fraction * m_ref)
+
+
 def hand_over(state: State, nbr, capacity, params: Params, cfg: Config):
     """Case B's end: a water particle lighter than PorousConfig.release_fraction of ρ_w Δx^d hands
     its mass to the sand neighbor with the most free pore volume, where that neighbor has room
     for all that comes to it this step, and is released to the free pool (``state.release``).
     capacity [C] (ρ_w φ V). Returns (state, released count [], mass handed over [])."""
     c = state.capacity
-    sand, water = state.kind == SAND, state.kind == WATER
-    m_ref = params.water.density * cfg.spacing**cfg.dim
-    light = water & (state.mass < cfg.porous.release_fraction * m_ref)
+    sand = state.kind == SAND
+    light = light_water(state, params, cfg)
     room = jnp.where(sand, capacity - state.absorbed, -1.0)
     cand = pad(jax.lax.stop_gradient(room), -1.0)[nbr]  # [C, K]
     k = jnp.argmax(cand, axis=1)
@@ -335,10 +355,9 @@ def emit(state: State, nbrs, fields: PorousFields, params: Params, cfg: Config):
     c = state.capacity
     sand, water = state.kind == SAND, state.kind == WATER
     nbr = nbrs.nbr
-    m_ref = params.water.density * cfg.spacing**cfg.dim
-    excess = jnp.where(sand, state.absorbed - fields.capacity, 0.0)
+    excess, over = emission_excess(state, fields, params, cfg)
     wet_near = jnp.any(pad(water, False)[nbr], axis=1)
-    request = fields.surface & ~wet_near & (excess > cfg.porous.emit_fraction * m_ref)
+    request = over & ~wet_near
     grant = allocate(state, request, cfg.porous.max_emit)
     side = ColourSide(fields.vol, sand.astype(excess.dtype))
     inputs = PassInputs(state.x, None, safe_support(state), side, ())
@@ -382,8 +401,17 @@ def porous_stage(ctx: Context):
     ex = exchange(s, nbrs.nbr, fields, params, cfg)
     dm = jnp.where(s.kind == WATER, ex.mass - s.mass, 0.0)
     s = s._replace(absorbed=ex.absorbed, mass=ex.mass)
-    s, released, handed = hand_over(s, nbrs.nbr, fields.capacity, params, cfg)
-    s, nbrs, emitted, short, emitted_mass = emit(s, nbrs, fields, params, cfg)
+    zero = jnp.zeros((), s.mass.dtype)
+    s, released, handed = jax.lax.cond(  # the search for a taker only in a step that releases
+        shared_over_sweep(jnp.any(light_water(s, params, cfg))),
+        lambda: hand_over(s, nbrs.nbr, fields.capacity, params, cfg),
+        lambda: (s, jnp.int32(0), zero),
+    )
+    s, nbrs, emitted, short, emitted_mass = jax.lax.cond(  # and emit only where sand may
+        shared_over_sweep(jnp.any(emission_excess(s, fields, params, cfg)[1])),
+        lambda: emit(s, nbrs, fields, params, cfg),
+        lambda: (s, nbrs, jnp.int32(0), jnp.int32(0), zero),
+    )
     sand = s.kind == SAND
     fill = jnp.where(sand, pore_fill(jnp.where(sand, s.absorbed, 0.0), fields.capacity), 0.0)
     s = s._replace(saturation=saturation(fill))
