@@ -33,6 +33,7 @@ from ...core.formula import F, formula
 from ...core.params import Config, Params
 from ...core.state import SAND, State
 from ...sph.operators import (
+    DivergenceSide,
     corrected_gradient,
     divergence_pair,
     divergence_weight,
@@ -210,22 +211,14 @@ def image_stress_term(i, j, x0, x1, x2, r2, w, f, hbar, z_j, z_image, fl0, fl1, 
     )  # fmt: skip
 
 
-class StressSide(NamedTuple):
-    """Per-particle scalars of the momentum balance, [C] each: the wet mass (zero off sand), the
-    components of A = σ/ρ² (``operators.SYMMETRIC``; zero off sand), the velocity v0, v1, v2 and
-    inv_rho = 1/ρ."""
-
-    mass: jnp.ndarray
-    a_xx: jnp.ndarray
-    a_yy: jnp.ndarray
-    a_zz: jnp.ndarray
-    a_xy: jnp.ndarray
-    a_xz: jnp.ndarray
-    a_yz: jnp.ndarray
-    v0: jnp.ndarray
-    v1: jnp.ndarray
-    v2: jnp.ndarray
-    inv_rho: jnp.ndarray
+StressSide = NamedTuple(
+    "StressSide",
+    [*DivergenceSide.__annotations__.items()]
+    + [(name, jnp.ndarray) for name in ("v0", "v1", "v2", "inv_rho")],
+)
+StressSide.__doc__ = """Per-particle scalars of the momentum balance, [C] each: those of the
+symmetric divergence (``operators.DivergenceSide``: the wet mass and the components of A = σ/ρ²,
+zero off sand), the velocity v0, v1, v2 and inv_rho = 1/ρ."""
 
 
 class StressCoefficients(NamedTuple):
