@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import backends
-from ..backends import compiled
+from ..backends import search
 from ..core.params import Config
 from ..sph.pairs import pad
 
@@ -53,7 +53,7 @@ def find_images(x: jnp.ndarray, alive: jnp.ndarray, h: jnp.ndarray, cfg: Config)
     x = jax.lax.stop_gradient(x)
     h = jax.lax.stop_gradient(h)
     if backends.runs_compiled(cfg, x):
-        return Images(*compiled.find_images(x, alive, h, cfg, face_sets(cfg.dim)))
+        return Images(*search.find_images(x, alive, h, cfg, face_sets(cfg.dim)))
     c = x.shape[0]
     lo = jnp.asarray(cfg.lower, x.dtype)
     hi = jnp.asarray(cfg.upper, x.dtype)

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import backends
-from ..backends import compiled
+from ..backends import search
 from ..core.context import Context, stage
 from ..core.diagnostics import MAX, OR, SUM, new_flag, set_if
 from ..core.errors import needed
@@ -87,7 +87,7 @@ def build(x: jnp.ndarray, alive: jnp.ndarray, cfg: Config) -> NeighborBuild:
     """
     x = jax.lax.stop_gradient(x)
     if backends.runs_compiled(cfg, x):
-        return NeighborBuild(*compiled.build(x, alive, cfg))
+        return NeighborBuild(*search.build(x, alive, cfg))
     c_cap, k_cap, m_cap = x.shape[0], cfg.neighbors.capacity, cfg.neighbors.cell_capacity
     shape = cfg.grid_shape
     n_cells = int(np.prod(shape))
