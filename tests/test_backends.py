@@ -253,8 +253,8 @@ def test_each_tensor_term_has_the_same_value_and_gradient_on_both_backends(
     side = _random_side(side_cls, s.capacity, np.random.default_rng(8))
     h = water.safe_support(s)
 
-    def f(x, side, c):
-        return one(PassInputs(x, None, h, side, coef), lists, c)
+    def f(x, side, c, rows=None):
+        return one(PassInputs(x, None, h, side, coef), lists._replace(rows=rows), c)
 
     jax_cfg = cfg.replace(backend="jax")
     got, want = f(s.x, side, cfg), f(s.x, side, jax_cfg)
@@ -262,6 +262,11 @@ def test_each_tensor_term_has_the_same_value_and_gradient_on_both_backends(
     scale = float(jnp.max(jnp.abs(want)))
     assert scale > 0.0, name
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=2e-6 * scale)
+    # asked for some rows only, both backends give those rows' sums and zero elsewhere
+    rows = jnp.asarray(np.random.default_rng(3).uniform(size=s.capacity) < 0.4)
+    masked = np.where(np.asarray(rows)[:, None], np.asarray(want), 0.0)
+    for c in (cfg, jax_cfg):
+        np.testing.assert_allclose(np.asarray(f(s.x, side, c, rows)), masked, atol=2e-6 * scale)
     u = jnp.asarray(np.random.default_rng(1).normal(size=want.shape), jnp.float32)
 
     def loss(x, side, c):

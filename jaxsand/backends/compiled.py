@@ -248,7 +248,8 @@ def image_sum(x, kc, nbr, wanted, row, flip, wall, side, coef, up):
 
 def neighbor_tensor_sum(x, kc, nbr, rows, side, coef):
     """[C, WIDTH] Σ_j term(i, j, x_ij (3), r2, w, f, hbar, side, coef), a tensor term's WIDTH
-    components, over each list (the pair vectors of the component form vanish at j = i)."""
+    components, over the list of each particle of ``rows`` (the pair vectors of the component
+    form vanish at j = i); zero on the other rows."""
     n = x.shape[0]
     out = np.zeros((n, WIDTH), _F)
     for t in numba.prange(rows.shape[0]):
