@@ -72,8 +72,8 @@ def _water_total(s) -> float:
 @pytest.mark.parametrize("backend", ["jax", "numba"])
 def test_the_exchange_conserves_water_and_keeps_saturation_in_bounds(backend):
     """One exchange, mild and then so strong (κ x 1e4) that the limits bind everywhere: the water
-    lost equals the water gained, no saturation leaves [0, 1], no mass goes negative, and the
-    compiled loops give the JAX loops' values."""
+    lost equals the water gained, no pore fill leaves [0, max_fill] (nor saturation [0, 1]), no
+    mass goes negative, and the compiled loops give the JAX loops' values."""
     s, nbr, cfg = _mixed(seed=1)
     cfg = cfg.replace(backend=backend)
     run = _exchange(cfg)
@@ -87,7 +87,9 @@ def test_the_exchange_conserves_water_and_keeps_saturation_in_bounds(backend):
                                    _water_total(s), rtol=2e-7)  # fmt: skip
         fill = pores.pore_fill(ex.absorbed, fields.capacity)
         assert float(jnp.min(jnp.where(sand, fill, 0.0))) >= -1e-6
-        assert float(jnp.max(jnp.where(sand, fill, 0.0))) <= 1.0 + 1e-6
+        # full pores take more only as compressed pore water, up to PorousConfig.max_fill
+        assert float(jnp.max(jnp.where(sand, fill, 0.0))) <= cfg.porous.max_fill + 1e-6
+        assert float(jnp.max(pores.saturation(fill))) <= 1.0
         assert float(jnp.min(jnp.where(water, ex.mass, 1.0))) >= 0.0
         if backend == "numba":
             ref = _exchange(cfg.replace(backend="jax"))(s, nbr, params)[1]

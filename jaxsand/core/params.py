@@ -208,6 +208,9 @@ class PorousConfig:
     emit_fraction     the excess over a sand particle's pore volume, as a share of ρ_w Δx^d,
                       above which a surface particle with no water near emits a new one (case C)
     max_diffusion     the largest explicit diffusion number Δt·(∂ṁ_f/∂m_f) the stage accepts
+    max_fill          the largest pore fill s* = m_f/(ρ_w φ V) a transfer may bring a sand
+                      particle to: above 1 the pore water is compressed, and its pore pressure
+                      (eq. 25) drives it on, as a saturated column under a head needs
     """
 
     enabled: bool = False
@@ -215,6 +218,7 @@ class PorousConfig:
     release_fraction: float = 0.02
     emit_fraction: float = 0.05
     max_diffusion: float = 0.5
+    max_fill: float = 1.5
 
     def replace(self, **changes) -> PorousConfig:
         return dataclasses.replace(self, **changes)

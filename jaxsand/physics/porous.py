@@ -55,6 +55,8 @@ from .pores import (
 from .water import DensitySide, density_pass, inverse_r2, safe_support, wall_images
 
 FLOW_FLOOR = 1e-18  # [kg per step] wanted flows up to this are paid in full or not at all
+PAYABLE = 1.0 - 1e-6  # the share of its holding a giver may pay in one step: the limited
+# outflows' float32 sum exceeds the holding by rounding (some 1e-7 of it) where it pays it all
 SURFACE_DENSITY = 0.9  # sand whose sand-only summation density is below this share of ρ_s0 is
 # at a free surface (a kernel support partly empty), where case C may emit a new particle
 
@@ -282,7 +284,8 @@ def exchange(state: State, nbr, fields: PorousFields, params: Params, cfg: Confi
     sand, water = state.kind == SAND, state.kind == WATER
     dt = cfg.dt
     held = jnp.where(sand, state.absorbed, jnp.where(water, state.mass, 0.0))
-    room = jnp.where(sand, jnp.maximum(fields.capacity - state.absorbed, 0.0), held)
+    top = cfg.porous.max_fill * fields.capacity
+    room = jnp.where(sand, jnp.maximum(top - state.absorbed, 0.0), held)
     ones = jnp.ones_like(held)
     side = PorousSide(fields.vol, sand.astype(held.dtype), fields.pot, ones, ones)
     coef = PorousCoefficients(
@@ -291,12 +294,13 @@ def exchange(state: State, nbr, fields: PorousFields, params: Params, cfg: Confi
     lists = PassLists(nbr, rows=fields.near)  # no flux elsewhere
     h = safe_support(state)
     inflow, outflow, rate = flow_pass(PassInputs(state.x, None, h, side, coef), lists, cfg).T
-    side = side._replace(give=_share(held, dt * outflow), take=_share(room, dt * inflow))
+    side = side._replace(give=_share(PAYABLE * held, dt * outflow), take=_share(room, dt * inflow))
     dm = dt * transfer_pass(PassInputs(state.x, None, h, side, coef), lists, cfg)
     sp = params.sand
-    stiffness = (sp.capillary_pressure + PORE_GAMMA * sp.pore_modulus) / jnp.where(
+    squeeze = PORE_GAMMA * sp.pore_modulus * jnp.maximum(fields.fill, 1.0) ** (PORE_GAMMA - 1.0)
+    stiffness = (sp.capillary_pressure + squeeze) / jnp.where(
         sand, fields.capacity, 1.0
-    )  # ∂Φ/∂m_f at s <= 1, an upper bound near s = 1
+    )  # ∂Φ/∂m_f at the step's fill, an upper bound of it near s* = 1
     diffusion = jnp.max(jnp.where(sand, dt * rate * stiffness, 0.0))
     return Exchange(
         absorbed=jnp.where(sand, state.absorbed + dm, 0.0),
