@@ -1,12 +1,14 @@
 """Walls: mirror images against brute force, the lattice density at walls, overflow reporting."""
 
 import itertools
+from types import SimpleNamespace
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxsand import load_scene, simulate
+from jaxsand.boundary.walls import wall_geometry, wall_viscosity_term
 from jaxsand.core import errors
 from jaxsand.physics import water
 from jaxsand.physics.water import IMAGE_OVERFLOW
@@ -146,3 +148,22 @@ def test_simulate_grows_the_wall_rows_and_reruns_the_chunk():
         assert rows < diag["wall_images"] <= diag["wall_capacity"]
         assert result.summary["steps"] == 2 * small.steps_per_frame
         np.testing.assert_allclose(result.frames[-1]["x"], want[-1]["x"], atol=1e-6)
+
+
+def test_wall_drag_acts_along_the_floor_and_not_along_the_side_walls():
+    """The tangential part of the walls' artificial viscosity (a no-slip drag) slows a particle
+    running along the floor, not one sliding along a side wall; the normal part still resists a
+    particle moving towards a face (docs/model_notes.md, "Walls")."""
+    sc, s, _, _ = _box_scene(2, jitter=0.0)
+    walls = wall_geometry(sc.cfg)
+    h = sc.cfg.support
+    x = jnp.asarray([[0.3 * h, 0.3 * h]])  # in the corner of the side wall and the floor
+    side = SimpleNamespace(h=jnp.asarray([h]), rho=jnp.asarray([1000.0]))
+    coef = SimpleNamespace(rho0=1000.0, artificial_viscosity=0.05, sound_speed=20.0)
+
+    def acc(v, axis):
+        return float(wall_viscosity_term(0, axis, x, jnp.asarray([v]), side, coef, walls))
+
+    assert acc([1.0, 0.0], 0) < -1.0  # along the floor: dragged [m/s² at 1 m/s]
+    assert acc([0.0, 1.0], 1) == 0.0  # up along the side wall, away from the floor: free
+    assert acc([-1.0, 0.0], 0) > 1.0  # towards the side wall: the normal part resists

@@ -42,6 +42,8 @@ KAPPA, MU, K_P = 1e-9, 1e-3, 300.0  # [m²], [Pa s], the default pore modulus [P
 DT = 2e-4  # [s]: a diffusion number of about 0.2
 HEADS = (0.0, 0.1)  # [m] of water above the sample
 
+pytestmark = pytest.mark.xdist_group("porous_darcy")  # one worker runs the cached runs once
+
 
 def permeameter_scene() -> dict:
     """The sample: a box of sand filling the column's width, ROWS spacings tall."""

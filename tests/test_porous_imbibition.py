@@ -30,6 +30,8 @@ KAPPA = 2.0e-9  # m²; the slow run has KAPPA / 10
 CHUNK, SAVE = 2000, 100  # steps of one compiled rollout, steps between frames
 FRONT = 2.0 * float(erfcinv(0.5))  # x_f / √(Dt) at s = s0/2
 
+pytestmark = pytest.mark.xdist_group("porous_imbibition")  # one worker runs the cached runs once
+
 
 def imbibition_scene(kappa: float = KAPPA) -> dict:
     """The pool and the dry strip, ROWS particles tall; k_c ≫ ρ_w g H (4000 Pa against 300 Pa) so

@@ -18,6 +18,7 @@ from jaxsand.physics.water import tait_pressure
 from jaxsand.sph import kernels
 
 DATA = Path(__file__).resolve().parent / "data"
+pytestmark = pytest.mark.xdist_group("water_validation")  # one worker runs each cached case once
 
 
 def _reference(name: str) -> np.ndarray:
@@ -75,9 +76,10 @@ def test_dam_break_front_advances_and_stays_nearly_incompressible():
 
 @functools.cache
 def settled_tank():
-    """A 2D tank 0.3 m wide filled to H = 0.3 m, settled for 1.5 s under a light damping (the
-    square lattice the column starts from is not its resting state: it rearranges, and the damping
-    takes out the energy that releases), then run free for 1 s."""
+    """A 2D tank 0.3 m wide filled to H = 0.3 m, settled for 2 s under a light damping (the
+    square lattice the column starts from is not its resting state: it rearranges, near 1.6–2 s
+    along the free-slip side walls, and the damping takes out the energy that releases), then run
+    free for 1 s."""
     depth, width, dx = 0.3, 0.3, 0.01
     scene = load_scene(
         {
@@ -95,7 +97,7 @@ def settled_tank():
     s, nbrs, _ = ro.initialize_jit(scene.state, params, cfg)
     settle = params._replace(damping=jnp.float32(5.0))
     n = scene.steps_per_frame
-    for _ in range(30):  # 1.5 s of damped settling
+    for _ in range(40):  # 2 s of damped settling
         s, nbrs, diag = ro.advance_jit(s, nbrs, settle, cfg, n)
     energies = []
     for _ in range(20):  # 1 s without damping (same compiled function: only Params change)

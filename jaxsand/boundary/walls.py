@@ -7,9 +7,13 @@ Without gravity the mirrored system is the material doubled, and the images' pre
 the exact gradient of its Tait energy: the walls conserve energy.
 
 Wall viscosity treats the wall side as fixed layers of material at rest, summed in closed form
-(``kernels.wall_tables``): Monaghan's artificial viscosity towards the face and a no-slip drag
-along it. A particle that would still cross a face is put back on it and loses its outward normal
-velocity (``enforce_walls``).
+(``kernels.wall_tables``): Monaghan's artificial viscosity towards every face, and its no-slip
+drag along the floor and the ceiling only (the faces normal to the vertical axis, along which
+gravity acts). Along the floor that drag is the bed's resistance to a thin sheet of water, which
+slows a dam-break front; along a side wall it would be numerical (water's own boundary layer,
+√(νt) < 1 mm, is far thinner than a particle), and it held a collapsing column up at the back
+wall (docs/model_notes.md, "Walls"). A particle that would still cross a face is put back on it
+and loses its outward normal velocity (``enforce_walls``).
 """
 
 from __future__ import annotations
@@ -87,7 +91,7 @@ def wall_viscous_acceleration(v_a, vn_lo, vn_hi, vt_along, factor):
     """Monaghan's artificial viscosity between a particle and the walls' layers (at rest), summed
     in closed form, on one axis a: a_a = −factor · (vn(d_lo/h) min(v_a, 0) + vn(d_hi/h) max(v_a, 0)
     + vt_along v_a); the normal part acts only towards a face, vt_along (the tables' vt of the
-    faces parallel to axis a) is a no-slip drag."""
+    floor and the ceiling, for a horizontal axis a) is a no-slip drag."""
     normal = minimum(v_a, F(0.0)) * vn_lo + maximum(v_a, F(0.0)) * vn_hi
     return -factor * (normal + vt_along * v_a)
 
@@ -101,12 +105,13 @@ def wall_viscosity_term(i, a, x, v, side, coef, walls):
         side.rho[i], h, coef.rho0, coef.artificial_viscosity, coef.sound_speed
     )
     vn_lo = vn_hi = along = F(0.0) * h
+    up = walls.lower.shape[0] - 1  # the vertical axis
     for b in range(walls.lower.shape[0]):
         vn_l, vt_l = wall_table((x[i, b] - walls.lower[b]) / h, walls)
         vn_u, vt_u = wall_table((walls.upper[b] - x[i, b]) / h, walls)
         if b == a:
             vn_lo, vn_hi = vn_l, vn_u
-        else:
+        elif b == up:
             along = along + (vt_l + vt_u)
     return wall_viscous_acceleration(v[i, a], vn_lo, vn_hi, along, factor)
 
