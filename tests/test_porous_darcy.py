@@ -160,7 +160,7 @@ def test_a_saturated_column_passes_the_darcy_flux_of_its_head(runs, head):
     r = runs[head]
     # steady: what the top plate gives the bottom one takes, to 1 %
     assert r.flux_in == pytest.approx(r.flux_out, rel=0.01)
-    # Darcy's law between the plates, (κ/μ)(ΔP/L), within 5 % (../shared/validation §6)
+    # Darcy's law between the plates, (κ/μ)(ΔP/L), within 5 % (REFERENCES.md §6)
     assert r.flux_out == pytest.approx(r.law, rel=0.05), (r.flux_out, r.law)
     # the model's law: λ (κ/μ) dΦ/dz, with the interior's own gradient of Φ, within 3 %
     lam = strip_rows(rows=15)[0][7]
