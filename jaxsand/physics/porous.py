@@ -18,11 +18,13 @@ flow potential Φ_i = p_i − Ψ_i + ρ_w g z_i whose differences drive Darcy's 
      particle drawn from the free pool.
 
 Before the explicit Euler update (eq. 30) every transfer is limited, pair by pair and
-symmetrically, by what the giver holds and by the free room of the taker (the free pore volume
-(1 − s) ρ_w φ V of sand; a water particle may take at most its own mass in one step), so no
-particle leaves [0, 1] through the exchange. Shapes: C slots, K neighbor slots, d = cfg.dim.
-The per-particle equations (porosity, saturation, potentials, pore pressure, wet sand) are in
-``physics.pores``. Reconstructions of the symbols the thesis lost are in docs/model_notes.md.
+symmetrically, by what the giver holds and by the room of the taker ((s_max − s*) ρ_w φ V of
+sand, s_max = PorousConfig.max_fill: full pores take more only as compressed pore water, whose
+pressure (eq. 25) drives it on; a water particle may take at most its own mass in one step), so
+no particle's saturation leaves [0, 1] through the exchange. Shapes: C slots, K neighbor slots,
+d = cfg.dim. The per-particle equations (porosity, saturation, potentials, pore pressure, wet
+sand) are in ``physics.pores``. Reconstructions of the symbols the thesis lost are in
+docs/model_notes.md.
 """
 
 from __future__ import annotations
@@ -279,8 +281,9 @@ def _share(have, want):
 def exchange(state: State, nbr, fields: PorousFields, params: Params, cfg: Config) -> Exchange:
     """Cases A, B and C of the pair exchange (module docstring), one explicit Euler step (eq. 30):
     the unlimited pair fluxes, each particle's outflow and inflow, the shares the giver can pay
-    (what it holds: m_f on sand, its mass on water) and the taker can take (the free pore volume
-    on sand, its own mass on water), then the limited fluxes. nbr [C, K]."""
+    (PAYABLE of what it holds: m_f on sand, its mass on water) and the taker can take (its room
+    up to PorousConfig.max_fill on sand, its own mass on water), then the limited fluxes.
+    nbr [C, K]."""
     sand, water = state.kind == SAND, state.kind == WATER
     dt = cfg.dt
     held = jnp.where(sand, state.absorbed, jnp.where(water, state.mass, 0.0))
