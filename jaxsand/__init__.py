@@ -5,12 +5,16 @@ Pure functional core: ``jaxsand.pipeline.step`` and ``jaxsand.rollout.advance`` 
 over a ``State`` and its neighbor list, with traced ``Params`` and a static ``Config``.
 """
 
-from . import pipeline, rollout
-from .core.errors import SimulationError
-from .core.params import Config, Params, make_params
-from .core.state import Frame, State
-from .driver import Result, simulate
-from .scene import Scene, SceneError, load_scene
+from .core.xla import set_cpu_flags
+
+set_cpu_flags()  # before jax starts its CPU client (jaxsand.core.xla)
+
+from . import pipeline, rollout  # noqa: E402
+from .core.errors import SimulationError  # noqa: E402
+from .core.params import Config, Params, make_params  # noqa: E402
+from .core.state import Frame, State  # noqa: E402
+from .driver import Result, simulate  # noqa: E402
+from .scene import Scene, SceneError, load_scene  # noqa: E402
 
 __all__ = [
     "Config",

@@ -6,6 +6,8 @@ import sys
 
 import pytest
 
+import jaxsand  # noqa: F401  (first: it sets XLA's CPU options before jax starts)
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:
