@@ -20,6 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from fitting.calibrate import SECANT_STEP
+
 EXAMPLE = Path(__file__).parent.parent / "examples" / "sand_column_fit_2d.toml"
 TRUE = {"friction_angle": 32.0, "cohesion": 80.0}
 CASES = {  # name: (fitted parameters, start values, the others at their true values)
@@ -74,19 +76,59 @@ def recover(case, spacing: float, ratio: float, optimizer: str, gradient: str, s
     return rows
 
 
-def secants(spacing: float, folder: Path):
-    """The derivative (reverse mode, ``fitting.gradient_check``) of the fit's loss along each
-    parameter at the start against its central secants over ±1° / ±10 % and half that: φ on a
-    dry column (c = 0), then φ and c on the cohesive one (c = 80 Pa) of the joint case."""
+def _secant_rows(label: str, problem, names, at, n_starts: int, secant_step: float) -> None:
+    """``secants``' rows for one column: ``problem`` at the values ``at`` of ``names``."""
+    import jax
     import jax.numpy as jnp
+    import numpy as np
 
+    from fitting.calibrate import loss_and_gradient
+    from fitting.problem import loss, residuals
+    from fitting.runs import jittered
+
+    params, scene = problem.parameters, problem.scene
+    values = jnp.asarray(at, jnp.float32)
+    u = jnp.stack([p.transform.inverse(v) for p, v in zip(params, values, strict=True)])
+    _, grad_u, _, _ = loss_and_gradient(
+        lambda v: residuals(problem, v), params, "secant", secant_step
+    )(u)
+    dv_du = [jax.grad(p.transform.forward)(u[i]) for i, p in enumerate(params)]
+    fit = np.asarray(grad_u) / np.asarray(dv_du)
+    reverse = np.asarray(jax.jit(jax.grad(lambda v: loss(problem, v)))(values))
+    loss_from = jax.jit(
+        lambda v, state: loss(problem._replace(scene=scene._replace(state=state)), v)
+    )
+    keys = jax.random.split(jax.random.PRNGKey(0), n_starts)
+    starts = [jittered(scene.state, scene.cfg.spacing, 1e-3, k) for k in keys]
+    for i, name in enumerate(names):
+        step = 1.0 if name == "friction_angle" else (0.1 * at[i] if at[i] >= 200 else 20.0)
+        e = jnp.zeros(len(names)).at[i].set(step)
+        sec = np.array([(float(loss_from(values + e, st)) - float(loss_from(values - e, st)))
+                        / (2 * step) for st in starts])  # fmt: skip
+        ref = sec.mean()
+        print(f"| {label} | {name} | {at[i]:g} | {fit[i]:.4g} | {reverse[i]:.4g} | "
+              f"{ref:.4g} (±{step:g}) | {sec.min():.3g} to {sec.max():.3g} | "
+              f"{fit[i] / ref:.2f} | {reverse[i] / ref:.2f} |", flush=True)  # fmt: skip
+
+
+def secants(spacing: float, folder: Path, secant_step: float, n_starts: int = 4):
+    """The sand-model issue's secant check on the fit's own scenes, at the joint case's start: φ
+    on a dry column (c = 0), then φ and c on the cohesive one (c = 80 Pa). For each parameter the
+    derivative of the fit's loss that ``calibrate`` descends (``gradient="secant"``: 2 Jᵀr/N with J
+    by central secants over ±``secant_step`` in the optimiser's coordinates, carried to the scene's
+    units) and the plain reverse-mode derivative, both from the scene's own start, against the
+    reference: the central secant of the loss over ±1° (φ) or ±10 % of c, averaged over
+    ``n_starts`` starts jittered by 1e-3 spacing (``fitting.runs.jittered``)."""
     from fitting import parameters as fp
-    from fitting.gradient_check import gradient_check
-    from fitting.problem import densities_of, loss, make_problem, profile_grid
+    from fitting.problem import checked, densities_of, make_problem, profile_grid
     from fitting.targets import from_run
     from jaxsand import driver, load_scene
 
     start = CASES["joint"][1]
+    print(f"| column | parameter | at | fit's gradient (secant ±{secant_step:g} in u) | "
+          "reverse mode | reference (secant, mean of starts) | spread of the starts' secants "
+          "| fit / reference | reverse / reference |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
     for label, c_true, c_start in (
         ("dry", 0.0, 0.0),
         ("cohesive", TRUE["cohesion"], start["cohesion"]),
@@ -104,20 +146,13 @@ def secants(spacing: float, folder: Path):
         )
         scene = load_scene(toml)
         bins, width = profile_grid(scene)
-        params = fp.lookup("friction_angle,cohesion")
+        names = ("friction_angle", "cohesion") if c_start else ("friction_angle",)
+        params = fp.lookup(names)
+        at = [start["friction_angle"], c_start][: len(names)]
         problem = make_problem(
             scene, params, from_run(sub / "target", bins, width, densities_of(scene))
         )
-        at = jnp.asarray([start["friction_angle"], c_start], jnp.float32)
-        checks = [("friction_angle", 1.0)] + ([("cohesion", 0.1 * c_start)] if c_start else [])
-        for i, (name, step) in enumerate(checks):
-
-            def along(t, i=i, p=problem, a=at):
-                return loss(p, a.at[i].set(t))
-
-            check = gradient_check(along, float(at[i]), [0.5 * step, step], name=name, show=False)
-            print(f"{label} column, {name}:")
-            print(check.table(name), flush=True)
+        _secant_rows(label, checked(problem, at), names, at, n_starts, secant_step)
 
 
 def cli_time(optimizer: str, gradient: str, steps: int, folder: Path) -> None:
@@ -147,13 +182,14 @@ def main():
     ap.add_argument("--cases", default="phi,c,joint")
     ap.add_argument("--ratios", default="1,1.5")
     ap.add_argument("--secants", action="store_true", help="only the secant check")
+    ap.add_argument("--secant-step", type=float, default=SECANT_STEP)
     ap.add_argument("--cli", action="store_true", help="only the wall time of `jaxsand fit`")
     args = ap.parse_args()
     folder = Path(tempfile.mkdtemp())
     if args.cli:
         return cli_time(args.optimizer, args.gradient, args.steps, folder)
     if args.secants:
-        return secants(args.spacing, folder)
+        return secants(args.spacing, folder, args.secant_step)
     print(
         f"spacing {args.spacing} m, {args.optimizer} on {args.gradient} gradients, at most "
         f"{args.steps} steps"

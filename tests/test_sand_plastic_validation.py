@@ -110,10 +110,10 @@ def slope(friction_angle: float, beta: float, duration: float = 0.6):
 
 
 def test_slope_stands_below_friction_angle_and_fails_above():
-    """φ = 30°: a 25° slope stands (its surface moves less than a spacing in 0.6 s); a 35° slope
-    fails (its surface moves by more than 3 spacings)."""
-    assert slope(30.0, 25.0) <= 1.0, slope(30.0, 25.0)
-    assert slope(30.0, 35.0) > 3.0, slope(30.0, 35.0)
+    """φ = 30°: a 27° slope stands (its surface moves less than a spacing in 0.6 s); a 33° slope
+    fails (its surface moves by more than 3 spacings): the angle of repose within ±3° of φ."""
+    assert slope(30.0, 27.0) <= 1.0, slope(30.0, 27.0)
+    assert slope(30.0, 33.0) > 3.0, slope(30.0, 33.0)
 
 
 def test_bed_does_not_creep():
