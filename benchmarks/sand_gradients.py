@@ -7,7 +7,8 @@ smoothed over two spacings) at every ``--frame`` seconds against the profiles of
 
   plain    the reverse-mode derivative from the unjittered start,
   fit      the mean of the reverse-mode derivatives over four starts jittered by 1e-3 spacing
-           (what ``fitting`` descends),
+           (an average over starts; ``benchmarks/fit_recovery.py --secants`` checks the secant
+           gradient of ``fitting.calibrate`` that cohesive fits descend),
   secant   the central secant over ±1° (φ) or ±10 % of c (±20 Pa where c < 200 Pa), averaged
            over the same four starts,
 

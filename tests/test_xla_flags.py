@@ -19,9 +19,10 @@ from jaxsand.core import xla
         ("", "0.10.2", True),
         ("--xla_force_host_platform_device_count=4", "0.11.0", True),
         ("", "0.11.1.dev20260901", True),
+        ("", "0.10.2rc1", True),
         ("--xla_cpu_experimental_ynn_fusion_type=", "0.10.2", False),  # the user's own choice
-        ("", "0.10.1", False),  # before the releases that read the option
-        ("", "0.12.0", False),  # after them: an unknown option would abort the process
+        ("", "0.10.1", False),  # before the regression
+        ("", "0.12.0", False),  # not known to read the option: an unknown one aborts the process
         ("", None, False),  # no jaxlib
     ],
 )

@@ -19,21 +19,17 @@ import jaxsand before the first jax computation.
 from __future__ import annotations
 
 import os
+import re
 from importlib import metadata
 
 OPTION = "xla_cpu_experimental_ynn_fusion_type"
 FLAG = f"--{OPTION}=-reduce"
-RELEASES = ((0, 10, 2), (0, 12, 0))  # jaxlib releases [first, end) that read OPTION
+RELEASES = ((0, 10, 2), (0, 12, 0))  # jaxlib [first, end): with the regression, reading OPTION
 
 
 def _release(version: str) -> tuple[int, ...]:
-    parts = []
-    for part in version.split(".")[:3]:
-        digits = "".join(ch for ch in part if ch.isdigit()) if part[:1].isdigit() else ""
-        if not digits:
-            break
-        parts.append(int(digits))
-    return tuple(parts)
+    """The leading numbers of a version: "0.10.2" -> (0, 10, 2), "0.11.0rc1" -> (0, 11, 0)."""
+    return tuple(int(n) for n in re.findall(r"\d+", re.match(r"[\d.]*", version).group())[:3])
 
 
 def wanted(flags: str, jaxlib_version: str | None) -> bool:
