@@ -1,119 +1,167 @@
-"""Are the gradients of a collapse informative? Reverse mode beside secants, over whole collapses.
+"""Is the gradient the fit descends informative? The fit's gradient, the exact derivative and the
+jittered-start secants of the fit's loss over whole collapses, at points over φ and c.
 
-A 2D column (a = 0.5, L0 = 0.2 m, ``--across`` particles across) of elastoplastic sand collapses
-for ``--duration`` seconds. The loss is the height-profile loss (``fitting.profiles``, profiles
-smoothed over two spacings) at every ``--frame`` seconds against the profiles of a target run at
-(φ*, c*) = (``--target``). At each point (φ, c) it prints, for φ and for c:
+The scene is the fit's 2D column of elastoplastic sand (examples/sand_column_fit_2d.toml): L0 =
+0.2 m wide, ``--aspect`` times as high (0.5), at ``--spacing`` (0.005 m: 800 particles), with the
+elastic wave speed five times the fastest flow √(2 g H0), run for ``--duration`` seconds (0.6: a
+collapse to rest) with a frame every 0.1 s. The loss is the fit's (``fitting.problem.loss``: the
+height profiles smoothed over two spacings, at every frame) against the run at ``--target``.
+A column stands where its cut height 4c/(ρg) tan(45° + φ/2) exceeds its height (at a = 0.5,
+above about 230 Pa at 30°); the default points collapse.
+At each point (φ, c), for φ and, where c > 0, for c (fitted on a log scale, so not at c = 0):
 
-  plain    the reverse-mode derivative from the unjittered start,
-  fit      the mean of the reverse-mode derivatives over four starts jittered by 1e-3 spacing
-           (an average over starts; ``benchmarks/fit_recovery.py --secants`` checks the secant
-           gradient of ``fitting.calibrate`` that cohesive fits descend),
-  secant   the central secant over ±1° (φ) or ±10 % of c (±20 Pa where c < 200 Pa), averaged
-           over the same four starts,
+  fit        the gradient ``fitting.calibrate`` descends (``gradient="secant"``: the loss's own
+             central secant over ±SECANT_STEP in the optimiser's coordinates, from the scene's
+             start), carried to the scene's units;
+  plain      the exact derivative (``jax.jacfwd``; reverse mode computes the same number) of the
+             loss of the frames up to each horizon t, the last horizon being the whole run;
+  reference  the central secant of the same loss over ±1° (φ) or ±10 % of c (±20 Pa below
+             200 Pa), averaged over four starts jittered by 1e-3 spacing
+             (``fitting.runs.jittered``).
 
-and the ratios to the secant. Usage:
+It prints a row per point and parameter with the ratios to the reference, and the horizon: the
+last frame time up to which the plain derivative of the loss up to that time stays within 25 %
+of that loss's reference secant. The runs of each secant run as one batch over the jax devices
+(``fitting.sweep.over_devices``; set XLA_FLAGS=--xla_force_host_platform_device_count=2 to use
+two cores). Usage:
 
-    python benchmarks/sand_gradients.py --points 25:0,30:100,35:300 --across 20
+    python benchmarks/sand_gradients.py --points 25:0,30:100 --spacing 0.01    # a quick look
+    python benchmarks/sand_gradients.py                                        # the 10 points
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import tempfile
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fitting.profiles import height_profile, profile_loss
-from fitting.runs import frames, jittered
-from jaxsand import load_scene
-from jaxsand.core.params import with_leaf
+from fitting import parameters as fp
+from fitting.calibrate import SECANT_STEP, loss_and_gradient
+from fitting.problem import checked, densities_of, make_problem, profile_grid, residuals
+from fitting.runs import jittered
+from fitting.sweep import over_devices
+from fitting.targets import from_run
+from jaxsand import driver, load_scene
 from jaxsand.core.state import SAND
 
-L0, ASPECT = 0.2, 0.5
+L0, G = 0.2, 9.81
+POINTS = "25:0,30:0,35:0,40:0,25:200,28:50,30:100,32:150,35:25,40:80"
+WITHIN = 0.25
 
 
-def column(across: int, duration: float, frame: float):
-    dx = L0 / across
-    h0 = ASPECT * L0
-    return load_scene(
-        {
-            "domain": {"dim": 2, "lower": [0, 0], "upper": [3 * L0, 1.25 * h0], "spacing": dx},
-            "time": {"duration": duration, "frame_every": frame},
-            "sand": {"friction_angle": 30.0},
-            "body": [{"material": "sand", "shape": "box", "lower": [0, 0], "upper": [L0, h0]}],
-        }
-    )
+def column(spacing: float, aspect: float, duration: float, phi: float, c: float) -> dict:
+    """The column of aspect ``aspect`` at ``spacing``, (φ [°], c [Pa]), as a scene dict."""
+    h0 = aspect * L0
+    return {
+        "name": "sand_column_fit_2d",
+        "domain": {"dim": 2, "lower": [0, 0], "upper": [2.5 * L0, 1.25 * h0], "spacing": spacing},
+        "time": {"duration": duration, "frame_every": 0.1},
+        "water": {"speed_of_sound": 5.0 * math.sqrt(2.0 * G * h0)},
+        "sand": {"density": 1600.0, "friction_angle": phi, "cohesion": c},
+        "body": [{"material": "sand", "shape": "box", "lower": [0, 0], "upper": [L0, h0]}],
+        "output": {"formats": ["npz"], "preview": False},
+    }
+
+
+def reference_step(name: str, value: float) -> float:
+    """The reference secant's half-step: 1° for φ, 10 % of c (20 Pa below 200 Pa)."""
+    return 1.0 if name == "friction_angle" else (0.1 * value if value >= 200.0 else 20.0)
+
+
+def point(problem, starts, at: np.ndarray):
+    """The rows of one point: problem at values ``at`` [P]; ``starts`` the stacked jittered
+    States [S, ...]."""
+    params, names = problem.parameters, [p.name for p in problem.parameters]
+    m, f, b = problem.target.profiles.shape
+    values = jnp.asarray(at, jnp.float32)
+    # the fit's gradient (the scene's own start)
+    u = jnp.stack([p.transform.inverse(v) for p, v in zip(params, values, strict=True)])
+    _, grad_u, _, r0 = loss_and_gradient(lambda v: residuals(problem, v), params, "secant")(u)
+    dv_du = np.array([float(jax.grad(p.transform.forward)(u[i])) for i, p in enumerate(params)])
+    fit = np.asarray(grad_u, np.float64) / dv_du
+    # the exact derivative of the loss up to each horizon
+    jac = np.asarray(jax.jit(jax.jacfwd(lambda v: residuals(problem, v)))(values), np.float64)
+    r0 = np.asarray(r0, np.float64).reshape(m, f, b)
+    jac = jac.reshape(m, f, b, len(names))
+    counts = m * b * np.arange(1, f + 1)
+    plain = 2.0 * np.cumsum(np.einsum("mfb,mfbp->fp", r0, jac), axis=0) / counts[:, None]
+    # the reference: ± a step of each parameter from each jittered start, in one batch
+    n_starts = jax.tree.leaves(starts)[0].shape[0]
+    steps = np.array([reference_step(n, v) for n, v in zip(names, at, strict=True)])
+    rows = []
+    for s in range(n_starts):
+        for i in range(len(names)):
+            for sign in (1.0, -1.0):
+                rows.append([*(at + sign * steps[i] * np.eye(len(names))[i]), s])
+
+    def run(row):
+        state = jax.tree.map(lambda a: a[row[-1].astype(jnp.int32)], starts)
+        scene = problem.scene._replace(state=state)
+        return residuals(problem._replace(scene=scene), row[:-1])
+
+    rs = np.asarray(jax.jit(over_devices(run))(jnp.asarray(rows, jnp.float32)), np.float64)
+    sq = (rs.reshape(len(rows), m, f, b) ** 2).sum(axis=(1, 3))  # [rows, F]
+    losses = np.cumsum(sq, axis=1) / counts  # [rows, F]: the loss up to each horizon
+    losses = losses.reshape(n_starts, len(names), 2, f)
+    secants = (losses[:, :, 0] - losses[:, :, 1]) / (2.0 * steps[None, :, None])  # [S, P, F]
+    reference = secants.mean(axis=0)  # [P, F]
+    out = []
+    for i, name in enumerate(names):
+        ratio_t = plain[:, i] / reference[i]
+        ok = np.abs(ratio_t - 1.0) <= WITHIN
+        horizon = 0.1 * (np.argmin(ok) if not ok.all() else f)
+        out.append(
+            (name, fit[i], plain[-1, i], reference[i, -1], secants[:, i, -1].min(),
+             secants[:, i, -1].max(), fit[i] / reference[i, -1], ratio_t[-1], horizon, ratio_t)
+        )  # fmt: skip
+    return out
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--points", default="25:0,30:100,35:300")
-    ap.add_argument("--target", default="30:50")
-    ap.add_argument("--across", type=int, default=20)
-    ap.add_argument("--duration", type=float, default=1.0)
-    ap.add_argument("--frame", type=float, default=0.2)
+    ap.add_argument("--points", default=POINTS, help="φ:c pairs [°:Pa], comma-separated")
+    ap.add_argument("--target", default="30:100")
+    ap.add_argument("--spacing", type=float, default=0.005)
+    ap.add_argument("--aspect", type=float, default=0.5)
+    ap.add_argument("--duration", type=float, default=0.6)
     ap.add_argument("--starts", type=int, default=4)
     args = ap.parse_args()
-    scene = column(args.across, args.duration, args.frame)
-    dx, spf, n_frames = scene.cfg.spacing, scene.steps_per_frame, scene.n_frames
-    n_steps = spf * n_frames
-    bins = jnp.arange(0.0, 3 * L0, dx) + 0.5 * dx
-    rho = scene.params.sand.density
-    print(
-        f"{int(np.sum(np.asarray(scene.state.kind) == SAND))} particles, {n_steps} steps of "
-        f"{scene.cfg.dt:.3g} s, frames every {args.frame} s"
-    )
-
-    def params_at(phi_deg, c):
-        p = with_leaf(scene.params, "sand.friction_angle", math.radians(phi_deg))
-        return with_leaf(p, "sand.cohesion", c)
-
-    def profiles(params, state):
-        fr = frames(scene, params, n_steps, spf, state)
-        return jax.vmap(lambda x, k, m: height_profile(x, k, m, SAND, rho, bins, 2 * dx))(
-            fr.x, fr.kind, fr.mass
-        )
-
+    folder = Path(tempfile.mkdtemp())
     phi_t, c_t = (float(v) for v in args.target.split(":"))
-    target = jax.jit(profiles)(params_at(phi_t, c_t), scene.state)
-
-    def loss(theta, state):
-        p = with_leaf(with_leaf(scene.params, "sand.friction_angle", theta[0]),
-                      "sand.cohesion", theta[1])  # fmt: skip
-        return profile_loss(profiles(p, state), target, ASPECT * L0)
-
-    value_grad = jax.jit(jax.value_and_grad(loss))
-    value = jax.jit(loss)
-    keys = jax.random.split(jax.random.PRNGKey(0), args.starts)
-    starts = [jittered(scene.state, dx, 1e-3, k) for k in keys]
-    for point in args.points.split(","):
-        phi, c = (float(v) for v in point.split(":"))
-        theta = jnp.asarray([math.radians(phi), c], jnp.float32)
+    truth = load_scene(column(args.spacing, args.aspect, args.duration, phi_t, c_t))
+    driver.simulate(truth, folder / "target", progress=False)
+    n_sand = int(np.sum(np.asarray(truth.state.kind) == SAND))
+    print(f"{n_sand} particles, {truth.n_frames * truth.steps_per_frame} steps of "
+          f"{truth.cfg.dt:.3g} s, target (φ, c) = ({phi_t:g}°, {c_t:g} Pa), the fit's secant "
+          f"step ±{SECANT_STEP:g} in u, {jax.device_count()} device(s)")  # fmt: skip
+    print("| φ [°] | c [Pa] | parameter | fit | plain | reference | the starts' secants "
+          "| fit / reference | plain / reference | horizon [s] "
+          "| plain / reference at 0.1, 0.2, … s |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for pt in args.points.split(","):
         t0 = time.perf_counter()
-        f0, g_plain = value_grad(theta, scene.state)
-        grads = np.stack([np.asarray(value_grad(theta, s)[1]) for s in starts])
-        steps = [math.radians(1.0), max(0.1 * c, 20.0)]
-        secants = []
-        for k, d in enumerate(steps):
-            e = jnp.zeros(2).at[k].set(d)
-            sec = [(float(value(theta + e, s)) - float(value(theta - e, s))) / (2 * d)
-                   for s in starts]  # fmt: skip
-            secants.append(np.mean(sec))
-        fit = grads.mean(axis=0)
-        for k, (name, unit) in enumerate((("phi", "1/deg"), ("c", "1/Pa"))):
-            scale = math.radians(1.0) if k == 0 else 1.0
-            print(
-                f"phi={phi:4.1f} c={c:6.1f} loss={float(f0):.4g} d/d{name} [{unit}]: "
-                f"plain {float(g_plain[k]) * scale:+.4g}  fit {fit[k] * scale:+.4g}  "
-                f"secant {secants[k] * scale:+.4g}  fit/secant {fit[k] / secants[k]:.2f}  "
-                f"plain/secant {float(g_plain[k]) / secants[k]:.2f}",
-                flush=True,
-            )
-        print(f"  ({time.perf_counter() - t0:.0f} s)", flush=True)
+        phi, c = (float(v) for v in pt.split(":"))
+        scene = load_scene(column(args.spacing, args.aspect, args.duration, phi, c))
+        bins, width = profile_grid(scene)
+        names = ("friction_angle", "cohesion") if c > 0 else ("friction_angle",)
+        at = np.array([phi, c][: len(names)])
+        target = from_run(folder / "target", bins, width, densities_of(scene))
+        problem = checked(make_problem(scene, fp.lookup(names), target), at)
+        keys = jax.random.split(jax.random.PRNGKey(0), args.starts)
+        states = [jittered(problem.scene.state, args.spacing, 1e-3, k) for k in keys]
+        starts = jax.tree.map(lambda *a: jnp.stack(a), *states)
+        for name, fit, plain, ref, lo, hi, fr, pr, hz, ratio_t in point(problem, starts, at):
+            unit = "/°" if name == "friction_angle" else "/Pa"
+            print(f"| {phi:g} | {c:g} | {name} | {fit:.3g}{unit} | {plain:.3g}{unit} | "
+                  f"{ref:.3g}{unit} | {lo:.3g} to {hi:.3g} | **{fr:.2f}** | {pr:.2f} | {hz:.1f} | "
+                  + ", ".join(f"{x:.2f}" for x in ratio_t) + " |", flush=True)  # fmt: skip
+        print(f"<!-- point {pt}: {time.perf_counter() - t0:.0f} s -->", flush=True)
 
 
 if __name__ == "__main__":

@@ -16,9 +16,17 @@ mode through a long rollout and yields the Jacobian J of the residuals, so ``gra
 Where the loss is rough on small scales (a cohesive collapse: the tension cut tears particles off
 at thresholds, and the loss of a whole run to rest wiggles at the scale of tenths of a degree),
 the exact derivative is the slope of the wiggles, not the trend. ``gradient="secant"`` is the
-smoothed estimate: J by central secants over ±``secant_step`` in u (0.05: 5 % of a cohesion,
-about 0.7° of a friction angle near 30°), from 2P + 1 runs made in one batch; it is the
-derivative of the loss averaged over that step, which is what a descent over such steps needs.
+smoothed estimate, from 2P + 1 runs made in one batch: the gradient is the central secant of the
+loss itself over ±``secant_step`` in u (0.05: 5 % of a cohesion, about 0.7° of a friction angle
+near 30°), (L(u + δeᵢ) − L(u − δeᵢ))/(2δ) = 2 Jᵢᵀ r̄ᵢ / N with Jᵢ the residuals' central
+secant and r̄ᵢ their mean over the two points; it is the derivative of the loss averaged over
+that step, which is what a descent over such steps needs. It is not 2 Jᵀ r(u) / N: where the
+residuals curve on the step's scale (a cohesive collapse along φ), r(u) differs from r̄ᵢ and
+that product has another slope (on the fit's cohesive column, 0.41 of the loss's ±1° secant
+averaged over jittered starts, where the loss's own secant is 0.86; docs/fitting.md). A larger
+step smooths more but moves the minimum of the smoothed loss where the loss is skewed: at ±0.1
+the quick joint fit of φ, c and κ of notebooks/04 ends 2° and 14 % off, at ±0.05 within its 1°
+and 10 %.
 
 The standard deviations are the Gauss–Newton (Laplace) estimate at the result: with J the
 Jacobian of the residuals with respect to the parameters (scene units) and σ² = Σ r² / (n − P)
@@ -77,24 +85,28 @@ class GaussNewtonState(NamedTuple):
 
 
 def gauss_newton(damping: float = 1e-3, max_step: float = 0.3):
-    """A damped Gauss–Newton step as an optax transformation: Δu = −(JᵀJ + λ D)⁻¹ Jᵀ r, with
-    J [N, P] and r [N] the residuals' Jacobian and values (the extra arguments ``jacobian`` and
-    ``residuals`` that ``calibrate`` passes), D the diagonal of JᵀJ, λ = ``damping``
-    (Levenberg–Marquardt's scaling), and the step cut to ``max_step`` per coordinate (a trust
-    region: 0.3 in u is 30 % of a cohesion). Near the optimum of a residual loss it converges in
-    a few steps where Adam needs tens; it needs forward-mode gradients (the Jacobian)."""
+    """A damped Gauss–Newton step as an optax transformation: Δu = −(JᵀJ + λ D)⁻¹ (N/2) g, with
+    g [P] the gradient of the loss L = Σ r²/N (the updates it transforms; (N/2) g = Jᵀ r for an
+    exact gradient), J [N, P] the residuals' Jacobian (the extra argument ``jacobian`` that
+    ``calibrate`` passes), D the diagonal of JᵀJ, λ = ``damping`` (Levenberg–Marquardt's
+    scaling), and the step cut to ``max_step`` per coordinate (a trust region: 0.3 in u is 30 %
+    of a cohesion). Near the optimum of a residual loss it converges in a few steps where Adam
+    needs tens; it needs the Jacobian (forward-mode or secant gradients). On secant gradients it
+    descends the loss's own secant slope, with JᵀJ as its curvature."""
 
     def init(params):
         del params
         return GaussNewtonState()
 
-    def update(updates, state, params=None, *, jacobian=None, residuals=None, **extra):
+    def update(updates, state, params=None, *, jacobian=None, **extra):
         del params, extra
-        if jacobian is None or residuals is None:
-            raise ValueError('gauss_newton needs the Jacobian: calibrate(..., gradient="forward")')
+        if jacobian is None:
+            raise ValueError(
+                'gauss_newton needs the Jacobian: calibrate(..., gradient="forward" or "secant")'
+            )
         jtj = jacobian.T @ jacobian
         lhs = jtj + damping * jnp.diag(jnp.diag(jtj)) + 1e-12 * jnp.eye(jtj.shape[0])
-        step = -jnp.linalg.solve(lhs, jacobian.T @ residuals)
+        step = -jnp.linalg.solve(lhs, 0.5 * jacobian.shape[0] * updates)
         scale = jnp.minimum(1.0, max_step / jnp.maximum(jnp.max(jnp.abs(step)), 1e-30))
         return (step * scale).astype(updates.dtype), state
 
@@ -127,9 +139,10 @@ def loss_and_gradient(
 ):
     """u [P] -> (L(u), ∇_u L [P], J [N, P] or None, r [N] or None) with L the mean square of
     ``residual_fn`` (of values [P] in scene units), jitted; ``gradient`` "forward" (jacfwd, with
-    the Jacobian and residuals), "secant" (central secants over ±secant_step in u, from one
-    batch of 2P + 1 runs split over the jax devices, ``fitting.sweep.over_devices``: vmapped on an
-    accelerator, one after another on a CPU) or "reverse" (value_and_grad, without J and r)."""
+    the Jacobian and residuals), "secant" (the loss's central secants over ±secant_step in u, and
+    J the residuals', from one batch of 2P + 1 runs split over the jax devices,
+    ``fitting.sweep.over_devices``: vmapped on an accelerator, one after another on a CPU) or
+    "reverse" (value_and_grad, without J and r)."""
 
     def resid_u(u):
         return residual_fn(_to_values(parameters, u))
@@ -148,7 +161,9 @@ def loss_and_gradient(
             rs = over_devices(resid_u)(points)
             r, p = rs[0], u.shape[0]
             jac = ((rs[1 : 1 + p] - rs[1 + p :]) / (2.0 * secant_step)).T
-            return jnp.mean(r * r), 2.0 * (jac.T @ r) / r.size, jac, r
+            losses = jnp.mean(rs * rs, axis=1)
+            grad = (losses[1 : 1 + p] - losses[1 + p :]) / (2.0 * secant_step)
+            return losses[0], grad, jac, r
 
     elif gradient == "reverse":
 
@@ -209,7 +224,7 @@ def calibrate(
 
     @jax.jit
     def descend(u, state, grad, jac, r):
-        updates, state = opt.update(grad, state, u, jacobian=jac, residuals=r)
+        updates, state = opt.update(grad, state, u, jacobian=jac)
         finite = jnp.all(jnp.isfinite(grad))
         return optax.apply_updates(u, updates), state, _to_values(parameters, u), finite
 

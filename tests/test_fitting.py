@@ -79,10 +79,11 @@ def test_calibrate_finds_a_known_minimum_with_adam_and_gauss_newton():
     adam = calibrate(residual_fn, params, init, max_steps=150, patience=20, progress=False)
     assert abs(adam.values["friction_angle"] - 31.0) < 0.3, adam.values
     assert abs(adam.values["cohesion"] / 120.0 - 1.0) < 0.03, adam.values
-    gn = calibrate(residual_fn, params, init, optimizer=gauss_newton(), max_steps=30,
-                   progress=False)  # fmt: skip
-    assert abs(gn.values["friction_angle"] - 31.0) < 0.03 and gn.steps < 30, gn
-    assert all(np.isfinite(list(gn.std.values())))
+    for gradient in ("forward", "secant"):
+        gn = calibrate(residual_fn, params, init, optimizer=gauss_newton(), max_steps=30,
+                       gradient=gradient, progress=False)  # fmt: skip
+        assert abs(gn.values["friction_angle"] - 31.0) < 0.03 and gn.steps < 30, (gradient, gn)
+        assert all(np.isfinite(list(gn.std.values())))
 
 
 def test_calibrate_skips_non_finite_steps():
@@ -210,6 +211,30 @@ def test_secant_gradient_is_the_derivative_of_the_step_averaged_loss():
     kd = 200.0 * SECANT_STEP
     assert float(jac_s[1, 0]) == pytest.approx(float(jac_f[1, 0]) * np.sin(kd) / kd, abs=2e-3)
     assert abs(float(jac_f[1, 0])) > 10 * abs(float(jac_s[1, 0]))
+
+
+def test_secant_gradient_is_the_central_secant_of_the_loss_itself():
+    """With residuals that curve on the step's scale, r = ((u − 0.2)², 0.5 u³), the secant
+    gradient equals (L(u + δ) − L(u − δ))/(2δ) of L = mean r² computed by hand, and differs from
+    2 Jᵀ r(u)/N by the residuals' curvature."""
+    from fitting.calibrate import SECANT_STEP, loss_and_gradient
+
+    params = fp.lookup("cohesion")  # u = log(c / 100)
+
+    def curved(v):
+        u = jnp.log(v[0] / 100.0)
+        return jnp.stack([(u - 0.2) ** 2, 0.5 * u**3])
+
+    def loss_of(u):
+        r = np.array([(u - 0.2) ** 2, 0.5 * u**3])
+        return float(np.mean(r * r))
+
+    u0, d = 0.45, SECANT_STEP
+    _, grad, jac, r = loss_and_gradient(curved, params, "secant")(jnp.asarray([u0], jnp.float32))
+    by_hand = (loss_of(u0 + d) - loss_of(u0 - d)) / (2 * d)
+    assert float(grad[0]) == pytest.approx(by_hand, rel=1e-3)
+    gauss_newton_form = float(2.0 * jac[:, 0] @ r / r.size)
+    assert abs(gauss_newton_form - by_hand) > 0.02 * abs(by_hand)
 
 
 def wet_column(kappa: float) -> dict:
