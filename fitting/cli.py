@@ -72,13 +72,19 @@ def _add_commands(sub) -> None:
     )
     fit.add_argument("-o", "--out", default="fit", help="output folder (default: ./fit)")
     fit.add_argument("--steps", type=int, default=40, help="most optimiser steps (40)")
-    fit.add_argument("--optimizer", choices=OPTIMIZERS, default="adam")
+    fit.add_argument(
+        "--optimizer",
+        choices=OPTIMIZERS,
+        default="gauss-newton",
+        help="Gauss-Newton (default: damped, on the residuals' Jacobian) or Adam",
+    )
     fit.add_argument("--lr", type=float, default=0.1, help="Adam's first step size (0.1)")
     fit.add_argument(
         "--gradient",
         choices=GRADIENTS,
-        default="forward",
-        help="forward mode (default), secant (smoothed) or reverse mode",
+        default="secant",
+        help="secant (default: the loss's slope over 5 %% steps, from a batch of perturbed runs), "
+        "forward mode or reverse mode (exact derivatives: the slope of a collapse's roughness)",
     )
     fit.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     sw = sub.add_parser("sweep", help="run a scene over a grid of parameter values")

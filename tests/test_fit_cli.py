@@ -82,15 +82,17 @@ def files(tmp_path_factory):
 
 
 def test_fit_writes_result_loss_and_profile_plots(files, tmp_path):
-    """A fit of φ to the run at 34° from 30° (3 Adam steps) writes result.json keyed by the name
-    given, in degrees, with a finite std and one loss per step, that moved φ towards 34°."""
+    """A fit of φ to the run at 34° from 30° (at most 3 steps of the defaults, Gauss–Newton on
+    secant gradients) writes result.json keyed by the name given, in degrees, with a finite std
+    and one loss per step, that moved φ towards 34°."""
     out = tmp_path / "fit"
     args = ["--params", "friction_angle", "--steps", "3", "-q", "-o", str(out)]
     status = cli.main(["fit", str(files["scene"]), "--target", str(files["target"]), *args])
     assert status == 0
     result = json.loads((out / "result.json").read_text())
+    assert (result["optimizer"], result["gradient"]) == ("gauss-newton", "secant")
     assert set(result["params"]) == set(result["std"]) == {"friction_angle"}
-    assert len(result["loss"]) == result["steps"] == 3
+    assert 1 <= len(result["loss"]) == result["steps"] <= 3
     assert result["init"]["friction_angle"] == pytest.approx(30.0, abs=1e-4)
     assert 30.5 < result["params"]["friction_angle"] < 38.0
     assert np.isfinite(result["std"]["friction_angle"])
