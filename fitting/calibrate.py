@@ -85,28 +85,30 @@ class GaussNewtonState(NamedTuple):
 
 
 def gauss_newton(damping: float = 1e-3, max_step: float = 0.3):
-    """A damped Gauss–Newton step as an optax transformation: Δu = −(JᵀJ + λ D)⁻¹ (N/2) g, with
-    g [P] the gradient of the loss L = Σ r²/N (the updates it transforms; (N/2) g = Jᵀ r for an
-    exact gradient), J [N, P] the residuals' Jacobian (the extra argument ``jacobian`` that
-    ``calibrate`` passes), D the diagonal of JᵀJ, λ = ``damping`` (Levenberg–Marquardt's
-    scaling), and the step cut to ``max_step`` per coordinate (a trust region: 0.3 in u is 30 %
-    of a cohesion). Near the optimum of a residual loss it converges in a few steps where Adam
-    needs tens; it needs the Jacobian (forward-mode or secant gradients). On secant gradients it
-    descends the loss's own secant slope, with JᵀJ as its curvature."""
+    """A damped Gauss–Newton step as an optax transformation: Δu = −(JᵀJ + λ D)⁻¹ Jᵀ r, with
+    J [N, P] and r [N] the residuals' Jacobian and values (the extra arguments ``jacobian`` and
+    ``residuals`` that ``calibrate`` passes), D the diagonal of JᵀJ, λ = ``damping``
+    (Levenberg–Marquardt's scaling), and the step cut to ``max_step`` per coordinate (a trust
+    region: 0.3 in u is 30 % of a cohesion). Near the optimum of a residual loss it converges in
+    a few steps where Adam needs tens; it needs the Jacobian (forward-mode or secant gradients).
+    It steps by the residuals' linear model, not by the gradient it is given: on secant
+    gradients the model's slope 2 Jᵀr/N differs from the loss's secant where the residuals curve
+    (module docstring), and descending the loss's secant with JᵀJ as the curvature instead left
+    the joint fit of φ and c to a finer target at its start (docs/fitting.md)."""
 
     def init(params):
         del params
         return GaussNewtonState()
 
-    def update(updates, state, params=None, *, jacobian=None, **extra):
+    def update(updates, state, params=None, *, jacobian=None, residuals=None, **extra):
         del params, extra
-        if jacobian is None:
+        if jacobian is None or residuals is None:
             raise ValueError(
                 'gauss_newton needs the Jacobian: calibrate(..., gradient="forward" or "secant")'
             )
         jtj = jacobian.T @ jacobian
         lhs = jtj + damping * jnp.diag(jnp.diag(jtj)) + 1e-12 * jnp.eye(jtj.shape[0])
-        step = -jnp.linalg.solve(lhs, 0.5 * jacobian.shape[0] * updates)
+        step = -jnp.linalg.solve(lhs, jacobian.T @ residuals)
         scale = jnp.minimum(1.0, max_step / jnp.maximum(jnp.max(jnp.abs(step)), 1e-30))
         return (step * scale).astype(updates.dtype), state
 
@@ -224,7 +226,7 @@ def calibrate(
 
     @jax.jit
     def descend(u, state, grad, jac, r):
-        updates, state = opt.update(grad, state, u, jacobian=jac)
+        updates, state = opt.update(grad, state, u, jacobian=jac, residuals=r)
         finite = jnp.all(jnp.isfinite(grad))
         return optax.apply_updates(u, updates), state, _to_values(parameters, u), finite
 
