@@ -10,9 +10,11 @@ A column stands where its cut height 4c/(ρg) tan(45° + φ/2) exceeds its heigh
 above about 230 Pa at 30°); the default points collapse.
 At each point (φ, c), for φ and, where c > 0, for c (fitted on a log scale, so not at c = 0):
 
-  fit        the gradient ``fitting.calibrate`` descends (``gradient="secant"``: the loss's own
-             central secant over ±SECANT_STEP in the optimiser's coordinates, from the scene's
-             start), carried to the scene's units;
+  fit        the gradient ``fitting.calibrate`` returns (``gradient="secant"``: the loss's own
+             central secant over ±SECANT_STEP in the optimiser's coordinates), carried to the
+             scene's units, from the scene's start or, with ``--fit-starts K``, of the loss
+             averaged over K jittered starts (``make_problem(..., starts=K)``; other starts than
+             the reference's);
   plain      the exact derivative (``jax.jacfwd``; reverse mode computes the same number) of the
              loss of the frames up to each horizon t, the last horizon being the whole run;
   reference  the central secant of the same loss over ±1° (φ) or ±10 % of c (±20 Pa below
@@ -74,20 +76,20 @@ def reference_step(name: str, value: float) -> float:
     return 1.0 if name == "friction_angle" else (0.1 * value if value >= 200.0 else 20.0)
 
 
-def point(problem, starts, at: np.ndarray):
-    """The rows of one point: problem at values ``at`` [P]; ``starts`` the stacked jittered
-    States [S, ...]."""
+def point(problem, fit_problem, starts, at: np.ndarray):
+    """The rows of one point: ``problem`` (one start) and ``fit_problem`` (the fit's starts) at
+    values ``at`` [P]; ``starts`` the reference's stacked jittered States [S, ...]."""
     params, names = problem.parameters, [p.name for p in problem.parameters]
     m, f, b = problem.target.profiles.shape
     values = jnp.asarray(at, jnp.float32)
     # the fit's gradient (the scene's own start)
     u = jnp.stack([p.transform.inverse(v) for p, v in zip(params, values, strict=True)])
-    _, grad_u, _, r0 = loss_and_gradient(lambda v: residuals(problem, v), params, "secant")(u)
+    _, grad_u, _, _ = loss_and_gradient(lambda v: residuals(fit_problem, v), params, "secant")(u)
     dv_du = np.array([float(jax.grad(p.transform.forward)(u[i])) for i, p in enumerate(params)])
     fit = np.asarray(grad_u, np.float64) / dv_du
     # the exact derivative of the loss up to each horizon
-    jac = np.asarray(jax.jit(jax.jacfwd(lambda v: residuals(problem, v)))(values), np.float64)
-    r0 = np.asarray(r0, np.float64).reshape(m, f, b)
+    jac, r0 = jax.jit(jax.jacfwd(lambda v: (residuals(problem, v),) * 2, has_aux=True))(values)
+    jac, r0 = np.asarray(jac, np.float64), np.asarray(r0, np.float64).reshape(m, f, b)
     jac = jac.reshape(m, f, b, len(names))
     counts = m * b * np.arange(1, f + 1)
     plain = 2.0 * np.cumsum(np.einsum("mfb,mfbp->fp", r0, jac), axis=0) / counts[:, None]
@@ -130,7 +132,8 @@ def main():
     ap.add_argument("--spacing", type=float, default=0.005)
     ap.add_argument("--aspect", type=float, default=0.5)
     ap.add_argument("--duration", type=float, default=0.6)
-    ap.add_argument("--starts", type=int, default=4)
+    ap.add_argument("--starts", type=int, default=4, help="the reference's jittered starts")
+    ap.add_argument("--fit-starts", type=int, default=1, help="the fit's loss's starts")
     args = ap.parse_args()
     folder = Path(tempfile.mkdtemp())
     phi_t, c_t = (float(v) for v in args.target.split(":"))
@@ -139,7 +142,8 @@ def main():
     n_sand = int(np.sum(np.asarray(truth.state.kind) == SAND))
     print(f"{n_sand} particles, {truth.n_frames * truth.steps_per_frame} steps of "
           f"{truth.cfg.dt:.3g} s, target (φ, c) = ({phi_t:g}°, {c_t:g} Pa), the fit's secant "
-          f"step ±{SECANT_STEP:g} in u, {jax.device_count()} device(s)")  # fmt: skip
+          f"step ±{SECANT_STEP:g} in u from {args.fit_starts} start(s), {jax.device_count()} "
+          "device(s)")  # fmt: skip
     print("| φ [°] | c [Pa] | parameter | fit | plain | reference | the starts' secants "
           "| fit / reference | plain / reference | horizon [s] "
           "| plain / reference at 0.1, 0.2, … s |")  # fmt: skip
@@ -156,7 +160,9 @@ def main():
         keys = jax.random.split(jax.random.PRNGKey(0), args.starts)
         states = [jittered(problem.scene.state, args.spacing, 1e-3, k) for k in keys]
         starts = jax.tree.map(lambda *a: jnp.stack(a), *states)
-        for name, fit, plain, ref, lo, hi, fr, pr, hz, ratio_t in point(problem, starts, at):
+        fit_problem = problem._replace(starts=args.fit_starts)
+        rows = point(problem, fit_problem, starts, at)
+        for name, fit, plain, ref, lo, hi, fr, pr, hz, ratio_t in rows:
             unit = "/°" if name == "friction_angle" else "/Pa"
             print(f"| {phi:g} | {c:g} | {name} | {fit:.3g}{unit} | {plain:.3g}{unit} | "
                   f"{ref:.3g}{unit} | {lo:.3g} to {hi:.3g} | **{fr:.2f}** | {pr:.2f} | {hz:.1f} | "

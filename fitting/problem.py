@@ -7,6 +7,13 @@ absorbed: ``fitting.targets.MATERIALS``), in units of the scene's initial height
 from its initial state on the JAX backend end to end (``fitting.runs.frames``: value and
 gradient from the same arithmetic) to the last target time, saving a Frame at every frame time
 of the scene; a target time must be one of them.
+
+A collapse's loss is rough: its slope over a degree of φ can change severalfold when every
+particle of the start moves by 1e-3 spacing (docs/fitting.md). A Problem with ``starts`` K > 1
+runs each parameter set from K starts jittered by ``JITTER`` spacing (``fitting.runs.jittered``,
+the same K starts for every parameter set: common random numbers) and stacks their residuals, so
+its loss is the mean of the K starts' losses: the loss averaged over the starts, smoother at the
+cost of K runs per set.
 """
 
 from __future__ import annotations
@@ -27,17 +34,20 @@ from jaxsand.physics.water import IMAGE_OVERFLOW
 from jaxsand.scene import Scene
 
 from .parameters import Parameter, apply, check_scene
-from .runs import frames
+from .runs import frames, jittered
 from .targets import MATERIALS, Target, floor_bins, material_profile
 
 SMOOTHING = 2.0  # the profiles' Gaussian width in initial spacings (fitting.profiles)
+JITTER = 1e-3  # the jittered starts' offsets, in initial spacings
+JITTER_SEED = 1  # the jittered starts' random key (fixed: every parameter set sees the same starts)
 
 
 class Problem(NamedTuple):
     """What ``residuals`` needs: the ``scene``, the ``parameters`` [P] to learn, the ``target``,
     the ``n_steps`` to its last time with a Frame every ``save_every`` steps, the rollout frames
     ``picked`` [F] that the target times are, the materials' rest ``densities`` {name: kg/m³},
-    and the profiles' ``scale`` [m]."""
+    the profiles' ``scale`` [m], and the number of ``starts`` each set runs from (1: the scene's
+    own; K > 1: K jittered starts, their residuals stacked [K·M·F·B])."""
 
     scene: Scene
     parameters: tuple[Parameter, ...]
@@ -47,10 +57,11 @@ class Problem(NamedTuple):
     picked: tuple[int, ...]
     densities: dict[str, float]
     scale: float
+    starts: int = 1
 
     @property
     def n_residuals(self) -> int:
-        return int(np.prod(self.target.profiles.shape))
+        return self.starts * int(np.prod(self.target.profiles.shape))
 
     @property
     def n_independent(self) -> float:
@@ -91,10 +102,12 @@ def frame_numbers(scene: Scene, times) -> np.ndarray:
     return k
 
 
-def make_problem(scene: Scene, parameters, target: Target) -> Problem:
-    """The Problem of fitting ``parameters`` of ``scene`` to ``target``. A target with another
-    material than the scene's or a time that is not a frame time of the scene is a ValueError
-    that says so."""
+def make_problem(scene: Scene, parameters, target: Target, starts: int = 1) -> Problem:
+    """The Problem of fitting ``parameters`` of ``scene`` to ``target``, each set run from
+    ``starts`` starts (module docstring). A target with another material than the scene's or a
+    time that is not a frame time of the scene is a ValueError that says so."""
+    if int(starts) != starts or starts < 1:
+        raise ValueError(f"starts must be a whole number of runs, at least 1; got {starts!r}")
     if scene.cfg.dim != 2:
         raise ValueError("a fit compares height profiles along the floor of a 2D scene (dim = 2)")
     check_scene(parameters, scene)
@@ -123,6 +136,7 @@ def make_problem(scene: Scene, parameters, target: Target) -> Problem:
         picked=tuple(int(i) - 1 for i in k),
         densities=densities_of(scene),
         scale=scale,
+        starts=int(starts),
     )
 
 
@@ -149,9 +163,17 @@ def checked(problem: Problem, values, margin: float = 1.5) -> Problem:
     return problem._replace(scene=scene._replace(cfg=cfg))
 
 
-def simulated_profiles(problem: Problem, params: Params) -> jnp.ndarray:
-    """The height profiles [M, F, B] of the run with ``params`` at the target's times."""
-    fr = frames(problem.scene, params, problem.n_steps, problem.save_every)
+def jittered_starts(problem: Problem):
+    """The ``problem.starts`` jittered starts, stacked States [K, ...] (module docstring)."""
+    scene = problem.scene
+    keys = jax.random.split(jax.random.PRNGKey(JITTER_SEED), problem.starts)
+    return jax.vmap(lambda k: jittered(scene.state, scene.cfg.spacing, JITTER, k))(keys)
+
+
+def simulated_profiles(problem: Problem, params: Params, state=None) -> jnp.ndarray:
+    """The height profiles [M, F, B] of the run with ``params`` at the target's times, from
+    ``state`` (default: the scene's)."""
+    fr = frames(problem.scene, params, problem.n_steps, problem.save_every, state)
     picked = jax.tree.map(lambda a: a[jnp.asarray(problem.picked)], fr)
     bins = jnp.asarray(problem.target.bins, jnp.float32)
     w, dens = problem.target.width, problem.densities
@@ -164,12 +186,17 @@ def simulated_profiles(problem: Problem, params: Params) -> jnp.ndarray:
 
 
 def residuals(problem: Problem, values) -> jnp.ndarray:
-    """r(θ) [M·F·B]: simulated minus target profiles over ``problem.scale``, for the parameters
-    at ``values`` [P] (scene units)."""
+    """r(θ) [M·F·B], or [K·M·F·B] from K starts: simulated minus target profiles over
+    ``problem.scale``, for the parameters at ``values`` [P] (scene units)."""
     params = apply(problem.scene.params, problem.parameters, values)
-    sim = simulated_profiles(problem, params)
     target = jnp.asarray(problem.target.profiles, jnp.float32)
-    return ((sim - target) / problem.scale).ravel()
+
+    def from_start(state):
+        return ((simulated_profiles(problem, params, state) - target) / problem.scale).ravel()
+
+    if problem.starts == 1:
+        return from_start(None)
+    return jax.lax.map(from_start, jittered_starts(problem)).ravel()
 
 
 def loss(problem: Problem, values) -> jnp.ndarray:

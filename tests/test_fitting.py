@@ -4,6 +4,7 @@ single runs; sharded over four host devices equal unsharded)."""
 
 from __future__ import annotations
 
+import functools
 import os
 import subprocess
 import sys
@@ -327,3 +328,39 @@ def test_wetting_depth_and_absorbed_fraction_of_a_known_state():
     assert float(wetting_depth(x, kind, absorbed, 0.6, direction=-1.0)) == pytest.approx(0.15)
     assert float(absorbed_fraction(kind, mass, absorbed)) == pytest.approx(4.0 / 6.0)
     assert float(wetting_depth(x, kind, jnp.zeros(4), 0.2)) == 0.0
+
+
+def test_a_problem_from_jittered_starts_stacks_their_residuals(wet_run):
+    """With starts = 2 the residuals are those of the two jittered starts (the same at every
+    call: common random numbers) one after the other, the second's those of a one-start problem
+    from it, so the loss is the mean of the two starts' losses; starts = 0 is a clear error."""
+    from fitting.problem import (
+        densities_of,
+        jittered_starts,
+        make_problem,
+        profile_grid,
+        residuals,
+    )
+    from fitting.targets import from_run
+
+    out, scene = wet_run
+    bins, width = profile_grid(scene)
+    target = from_run(out, bins, width, densities_of(scene))
+    params = fp.lookup("permeability")
+    two = make_problem(scene, params, target, starts=2)
+    v = jnp.asarray([3e-9])
+    stacked = np.asarray(jax.jit(lambda a: residuals(two, a))(v))
+    assert stacked.shape == (two.n_residuals,) == (2 * target.profiles.size,)
+    states = jittered_starts(two)
+    moved = np.abs(np.asarray(states.x[0]) - np.asarray(scene.state.x))
+    assert 0 < moved.max() <= 1e-3 * scene.cfg.spacing * (1 + 1e-5)
+    second = make_problem(scene._replace(state=jax.tree.map(lambda a: a[1], states)), params,
+                          target)  # fmt: skip
+    alone = np.asarray(jax.jit(functools.partial(residuals, second))(v))
+    # the same run up to rounding (compiled inside the map or alone)
+    np.testing.assert_allclose(stacked.reshape(2, -1)[1], alone, rtol=0, atol=5e-5)
+    apart = np.max(np.abs(stacked.reshape(2, -1)[0] - stacked.reshape(2, -1)[1]))
+    print(f"the two starts' residuals differ by up to {apart:.3g}")
+    assert apart > 5e-5
+    with pytest.raises(ValueError, match="at least 1"):
+        make_problem(scene, params, target, starts=0)
