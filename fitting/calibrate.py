@@ -23,10 +23,7 @@ secant and r̄ᵢ their mean over the two points; it is the derivative of the lo
 that step, which is what a descent over such steps needs. It is not 2 Jᵀ r(u) / N: where the
 residuals curve on the step's scale (a cohesive collapse along φ), r(u) differs from r̄ᵢ and
 that product has another slope (on the fit's cohesive column, 0.41 of the loss's ±1° secant
-averaged over jittered starts, where the loss's own secant is 0.86; docs/fitting.md). A larger
-step smooths more but moves the minimum of the smoothed loss where the loss is skewed: at ±0.1
-the quick joint fit of φ, c and κ of notebooks/04 ends 2° and 14 % off, at ±0.05 within its 1°
-and 10 %.
+averaged over jittered starts, where the loss's own secant is 0.86; docs/fitting.md).
 
 The standard deviations are the Gauss–Newton (Laplace) estimate at the result: with J the
 Jacobian of the residuals with respect to the parameters (scene units) and σ² = Σ r² / (n − P)
