@@ -114,12 +114,11 @@ def _secant_rows(label: str, problem, names, at, n_starts: int, secant_step: flo
 def secants(spacing: float, folder: Path, secant_step: float, n_starts: int = 4):
     """The sand-model issue's secant check on the fit's own scenes, at the joint case's start: φ
     on a dry column (c = 0), then φ and c on the cohesive one (c = 80 Pa). For each parameter the
-    derivative of the fit's loss that ``calibrate`` descends (``gradient="secant"``: 2 Jᵀr/N with J
-    by central secants over ±``secant_step`` in the optimiser's coordinates, carried to the scene's
+    derivative of the fit's loss that ``calibrate`` returns (``gradient="secant"``: the loss's
+    central secant over ±``secant_step`` in the optimiser's coordinates, carried to the scene's
     units) and the plain reverse-mode derivative, both from the scene's own start, against the
     reference: the central secant of the loss over ±1° (φ) or ±10 % of c (±20 Pa below 200 Pa),
-    averaged over
-    ``n_starts`` starts jittered by 1e-3 spacing (``fitting.runs.jittered``)."""
+    averaged over ``n_starts`` starts jittered by 1e-3 spacing (``fitting.runs.jittered``)."""
     from fitting import parameters as fp
     from fitting.problem import checked, densities_of, make_problem, profile_grid
     from fitting.targets import from_run
