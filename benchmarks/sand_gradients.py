@@ -53,7 +53,7 @@ from jaxsand import driver, load_scene
 from jaxsand.core.state import SAND
 
 L0, G = 0.2, 9.81
-POINTS = "25:0,30:0,35:0,40:0,25:200,28:50,30:100,32:150,35:25,40:80"
+POINTS = "25:0,30:0,35:0,40:0,25:200,28:50,30:120,34:150,36:25,40:60"
 WITHIN = 0.25
 
 
@@ -82,7 +82,7 @@ def point(problem, fit_problem, starts, at: np.ndarray):
     params, names = problem.parameters, [p.name for p in problem.parameters]
     m, f, b = problem.target.profiles.shape
     values = jnp.asarray(at, jnp.float32)
-    # the fit's gradient (the scene's own start)
+    # the fit's gradient (from the fit's starts)
     u = jnp.stack([p.transform.inverse(v) for p, v in zip(params, values, strict=True)])
     _, grad_u, _, _ = loss_and_gradient(lambda v: residuals(fit_problem, v), params, "secant")(u)
     dv_du = np.array([float(jax.grad(p.transform.forward)(u[i])) for i, p in enumerate(params)])
@@ -128,13 +128,15 @@ def point(problem, fit_problem, starts, at: np.ndarray):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--points", default=POINTS, help="φ:c pairs [°:Pa], comma-separated")
-    ap.add_argument("--target", default="30:100")
+    ap.add_argument("--target", default="32:80")
     ap.add_argument("--spacing", type=float, default=0.005)
     ap.add_argument("--aspect", type=float, default=0.5)
     ap.add_argument("--duration", type=float, default=0.6)
     ap.add_argument("--starts", type=int, default=4, help="the reference's jittered starts")
     ap.add_argument("--fit-starts", type=int, default=1, help="the fit's loss's starts")
     args = ap.parse_args()
+    if args.starts < 1 or args.fit_starts < 1:
+        ap.error("--starts and --fit-starts count runs: at least 1")
     folder = Path(tempfile.mkdtemp())
     phi_t, c_t = (float(v) for v in args.target.split(":"))
     truth = load_scene(column(args.spacing, args.aspect, args.duration, phi_t, c_t))
