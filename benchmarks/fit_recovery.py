@@ -20,8 +20,6 @@ import tempfile
 import time
 from pathlib import Path
 
-from fitting.calibrate import SECANT_STEP
-
 EXAMPLE = Path(__file__).parent.parent / "examples" / "sand_column_fit_2d.toml"
 TRUE = {"friction_angle": 32.0, "cohesion": 80.0}
 CASES = {  # name: (fitted parameters, start values, the others at their true values)
@@ -76,7 +74,7 @@ def recover(case, spacing: float, ratio: float, optimizer: str, gradient: str, s
     return rows
 
 
-def _secant_rows(label: str, problem, names, at, n_starts: int, secant_step: float) -> None:
+def _secant_rows(label: str, problem, names, at, n_starts: int) -> None:
     """``secants``' rows for one column: ``problem`` at the values ``at`` of ``names``."""
     import jax
     import jax.numpy as jnp
@@ -89,9 +87,7 @@ def _secant_rows(label: str, problem, names, at, n_starts: int, secant_step: flo
     params, scene = problem.parameters, problem.scene
     values = jnp.asarray(at, jnp.float32)
     u = jnp.stack([p.transform.inverse(v) for p, v in zip(params, values, strict=True)])
-    _, grad_u, _, _ = loss_and_gradient(
-        lambda v: residuals(problem, v), params, "secant", secant_step
-    )(u)
+    _, grad_u, _, _ = loss_and_gradient(lambda v: residuals(problem, v), params, "secant")(u)
     dv_du = [jax.grad(p.transform.forward)(u[i]) for i, p in enumerate(params)]
     fit = np.asarray(grad_u) / np.asarray(dv_du)
     reverse = np.asarray(jax.jit(jax.grad(lambda v: loss(problem, v)))(values))
@@ -101,7 +97,7 @@ def _secant_rows(label: str, problem, names, at, n_starts: int, secant_step: flo
     keys = jax.random.split(jax.random.PRNGKey(0), n_starts)
     starts = [jittered(scene.state, scene.cfg.spacing, 1e-3, k) for k in keys]
     for i, name in enumerate(names):
-        step = 1.0 if name == "friction_angle" else (0.1 * at[i] if at[i] >= 200 else 20.0)
+        step = float(params[i].secant_half_step(at[i]))
         e = jnp.zeros(len(names)).at[i].set(step)
         sec = np.array([(float(loss_from(values + e, st)) - float(loss_from(values - e, st)))
                         / (2 * step) for st in starts])  # fmt: skip
@@ -111,21 +107,21 @@ def _secant_rows(label: str, problem, names, at, n_starts: int, secant_step: flo
               f"{fit[i] / ref:.2f} | {reverse[i] / ref:.2f} |", flush=True)  # fmt: skip
 
 
-def secants(spacing: float, folder: Path, secant_step: float, n_starts: int = 4):
+def secants(spacing: float, folder: Path, n_starts: int = 4):
     """The sand-model issue's secant check on the fit's own scenes, at the joint case's start: φ
     on a dry column (c = 0), then φ and c on the cohesive one (c = 80 Pa). For each parameter the
     derivative of the fit's loss that ``calibrate`` returns (``gradient="secant"``: the loss's
-    central secant over ±``secant_step`` in the optimiser's coordinates, carried to the scene's
-    units) and the plain reverse-mode derivative, both from the scene's own start, against the
-    reference: the central secant of the loss over ±1° (φ) or ±10 % of c (±20 Pa below 200 Pa),
-    averaged over ``n_starts`` starts jittered by 1e-3 spacing (``fitting.runs.jittered``)."""
+    central secant over ± each parameter's ``secant_half_step``, carried to the scene's units)
+    and the plain reverse-mode derivative, both from the scene's own start, against the reference:
+    the central secant of the loss over the same steps (±1° of φ; ±10 % of c, ±20 Pa below 200
+    Pa), averaged over ``n_starts`` starts jittered by 1e-3 spacing (``fitting.runs.jittered``)."""
     from fitting import parameters as fp
     from fitting.problem import checked, densities_of, make_problem, profile_grid
     from fitting.targets import from_run
     from jaxsand import driver, load_scene
 
     start = CASES["joint"][1]
-    print(f"| column | parameter | at | fit's gradient (secant ±{secant_step:g} in u) | "
+    print("| column | parameter | at | fit's gradient (secant) | "
           "reverse mode | reference (secant, mean of starts) | spread of the starts' secants "
           "| fit / reference | reverse / reference |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|---|")
@@ -152,7 +148,7 @@ def secants(spacing: float, folder: Path, secant_step: float, n_starts: int = 4)
         problem = make_problem(
             scene, params, from_run(sub / "target", bins, width, densities_of(scene))
         )
-        _secant_rows(label, checked(problem, at), names, at, n_starts, secant_step)
+        _secant_rows(label, checked(problem, at), names, at, n_starts)
 
 
 def cli_time(optimizer: str, gradient: str, steps: int, folder: Path) -> None:
@@ -182,14 +178,13 @@ def main():
     ap.add_argument("--cases", default="phi,c,joint")
     ap.add_argument("--ratios", default="1,1.5")
     ap.add_argument("--secants", action="store_true", help="only the secant check")
-    ap.add_argument("--secant-step", type=float, default=SECANT_STEP)
     ap.add_argument("--cli", action="store_true", help="only the wall time of `jaxsand fit`")
     args = ap.parse_args()
     folder = Path(tempfile.mkdtemp())
     if args.cli:
         return cli_time(args.optimizer, args.gradient, args.steps, folder)
     if args.secants:
-        return secants(args.spacing, folder, args.secant_step)
+        return secants(args.spacing, folder)
     print(
         f"spacing {args.spacing} m, {args.optimizer} on {args.gradient} gradients, at most "
         f"{args.steps} steps"

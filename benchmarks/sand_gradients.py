@@ -11,17 +11,19 @@ above about 230 Pa at 30°); the default points collapse.
 At each point (φ, c), for φ and, where c > 0, for c (fitted on a log scale, so not at c = 0):
 
   fit        the gradient ``fitting.calibrate`` returns (``gradient="secant"``: the loss's own
-             central secant over ±SECANT_STEP in the optimiser's coordinates), carried to the
-             scene's units, from the scene's start or, with ``--fit-starts K``, of the loss
-             averaged over K jittered starts (``make_problem(..., starts=K)``; other starts than
-             the reference's);
+             central secant over ± each parameter's ``secant_half_step``, the reference's
+             steps), carried to the scene's units, from the scene's start or, with
+             ``--fit-starts K``, of the loss averaged over K jittered starts
+             (``make_problem(..., starts=K)``; other starts than the reference's);
   plain      the exact derivative (``jax.jacfwd``; reverse mode computes the same number) of the
              loss of the frames up to each horizon t, the last horizon being the whole run;
   reference  the central secant of the same loss over ±1° (φ) or ±10 % of c (±20 Pa below
-             200 Pa), averaged over four starts jittered by 1e-3 spacing
+             200 Pa: ``Parameter.secant_half_step``), averaged over four starts jittered by
+             1e-3 spacing
              (``fitting.runs.jittered``).
 
-It prints a row per point and parameter with the ratios to the reference, and the horizon: the
+It prints a row per point and parameter with the reference's standard error (the starts' standard
+deviation over √starts, as a share of their mean), the ratios to the reference, and the horizon: the
 last frame time up to which the plain derivative of the loss up to that time stays within 25 %
 of that loss's reference secant. The runs of each secant run as one batch over the jax devices
 (``fitting.sweep.over_devices``; set XLA_FLAGS=--xla_force_host_platform_device_count=2 to use
@@ -44,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fitting import parameters as fp
-from fitting.calibrate import SECANT_STEP, loss_and_gradient
+from fitting.calibrate import loss_and_gradient
 from fitting.problem import checked, densities_of, make_problem, profile_grid, residuals
 from fitting.runs import jittered
 from fitting.sweep import over_devices
@@ -71,11 +73,6 @@ def column(spacing: float, aspect: float, duration: float, phi: float, c: float)
     }
 
 
-def reference_step(name: str, value: float) -> float:
-    """The reference secant's half-step: 1° for φ, 10 % of c (20 Pa below 200 Pa)."""
-    return 1.0 if name == "friction_angle" else (0.1 * value if value >= 200.0 else 20.0)
-
-
 def point(problem, fit_problem, starts, at: np.ndarray):
     """The rows of one point: ``problem`` (one start) and ``fit_problem`` (the fit's starts) at
     values ``at`` [P]; ``starts`` the reference's stacked jittered States [S, ...]."""
@@ -95,7 +92,7 @@ def point(problem, fit_problem, starts, at: np.ndarray):
     plain = 2.0 * np.cumsum(np.einsum("mfb,mfbp->fp", r0, jac), axis=0) / counts[:, None]
     # the reference: ± a step of each parameter from each jittered start, in one batch
     n_starts = jax.tree.leaves(starts)[0].shape[0]
-    steps = np.array([reference_step(n, v) for n, v in zip(names, at, strict=True)])
+    steps = np.array([float(p.secant_half_step(v)) for p, v in zip(params, at, strict=True)])
     rows = []
     for s in range(n_starts):
         for i in range(len(names)):
@@ -118,9 +115,11 @@ def point(problem, fit_problem, starts, at: np.ndarray):
         ratio_t = plain[:, i] / reference[i]
         ok = np.abs(ratio_t - 1.0) <= WITHIN
         horizon = 0.1 * (np.argmin(ok) if not ok.all() else f)
+        sem = secants[:, i, -1].std(ddof=1) / math.sqrt(n_starts) if n_starts > 1 else math.nan
         out.append(
             (name, fit[i], plain[-1, i], reference[i, -1], secants[:, i, -1].min(),
-             secants[:, i, -1].max(), fit[i] / reference[i, -1], ratio_t[-1], horizon, ratio_t)
+             secants[:, i, -1].max(), sem / abs(reference[i, -1]), fit[i] / reference[i, -1],
+             ratio_t[-1], horizon, ratio_t)
         )  # fmt: skip
     return out
 
@@ -144,12 +143,11 @@ def main():
     n_sand = int(np.sum(np.asarray(truth.state.kind) == SAND))
     print(f"{n_sand} particles, {truth.n_frames * truth.steps_per_frame} steps of "
           f"{truth.cfg.dt:.3g} s, target (φ, c) = ({phi_t:g}°, {c_t:g} Pa), the fit's secant "
-          f"step ±{SECANT_STEP:g} in u from {args.fit_starts} start(s), {jax.device_count()} "
-          "device(s)")  # fmt: skip
+          f"from {args.fit_starts} start(s), {jax.device_count()} device(s)")  # fmt: skip
     print("| φ [°] | c [Pa] | parameter | fit | plain | reference | the starts' secants "
-          "| fit / reference | plain / reference | horizon [s] "
+          "| reference's standard error | fit / reference | plain / reference | horizon [s] "
           "| plain / reference at 0.1, 0.2, … s |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for pt in args.points.split(","):
         t0 = time.perf_counter()
         phi, c = (float(v) for v in pt.split(":"))
@@ -164,10 +162,11 @@ def main():
         starts = jax.tree.map(lambda *a: jnp.stack(a), *states)
         fit_problem = problem._replace(starts=args.fit_starts)
         rows = point(problem, fit_problem, starts, at)
-        for name, fit, plain, ref, lo, hi, fr, pr, hz, ratio_t in rows:
+        for name, fit, plain, ref, lo, hi, se, fr, pr, hz, ratio_t in rows:
             unit = "/°" if name == "friction_angle" else "/Pa"
             print(f"| {phi:g} | {c:g} | {name} | {fit:.3g}{unit} | {plain:.3g}{unit} | "
-                  f"{ref:.3g}{unit} | {lo:.3g} to {hi:.3g} | **{fr:.2f}** | {pr:.2f} | {hz:.1f} | "
+                  f"{ref:.3g}{unit} | {lo:.3g} to {hi:.3g} | {100 * se:.0f} % | **{fr:.2f}** | "
+                  f"{pr:.2f} | {hz:.1f} | "
                   + ", ".join(f"{x:.2f}" for x in ratio_t) + " |", flush=True)  # fmt: skip
         print(f"<!-- point {pt}: {time.perf_counter() - t0:.0f} s -->", flush=True)
 

@@ -17,13 +17,14 @@ Where the loss is rough on small scales (a cohesive collapse: the tension cut te
 at thresholds, and the loss of a whole run to rest wiggles at the scale of tenths of a degree),
 the exact derivative is the slope of the wiggles, not the trend. ``gradient="secant"`` is the
 smoothed estimate, from 2P + 1 runs made in one batch: the gradient is the central secant of the
-loss itself over ±``secant_step`` in u (0.05: 5 % of a cohesion, about 0.7° of a friction angle
-near 30°), (L(u + δeᵢ) − L(u − δeᵢ))/(2δ) = 2 Jᵢᵀ r̄ᵢ / N with Jᵢ the residuals' central
-secant and r̄ᵢ their mean over the two points; it is the derivative of the loss averaged over
-that step, which is what a descent over such steps needs. It is not 2 Jᵀ r(u) / N: where the
-residuals curve on the step's scale (a cohesive collapse along φ), r(u) differs from r̄ᵢ and
-that product has another slope (on the fit's cohesive column, 0.41 of the loss's ±1° secant
-averaged over jittered starts, where the loss's own secant is 0.86; docs/fitting.md).
+loss itself over ± each parameter's half-step hᵢ in scene units
+(``Parameter.secant_half_step``: ±1° of φ, ±10 % of c and at least ±20 Pa, ±10 % of κ, the
+steps over which the sand model's gradients are checked), (L(v + hᵢeᵢ) − L(v − hᵢeᵢ))/(2hᵢ) =
+2 Jᵢᵀ r̄ᵢ / N with Jᵢ the residuals' central secant and r̄ᵢ their mean over the two points, carried
+to u by dv/du; it is the derivative of the loss averaged over that step, which is what a descent
+over such steps needs. It is not 2 Jᵀ r(v) / N: where the residuals curve on the step's scale (a
+cohesive collapse along φ), r(v) differs from r̄ᵢ and that product has another slope
+(docs/fitting.md).
 
 The standard deviations are the Gauss–Newton (Laplace) estimate at the result: with J the
 Jacobian of the residuals with respect to the parameters (scene units) and σ² = Σ r² / (n − P)
@@ -130,18 +131,13 @@ def _to_values(parameters, u):
     return jnp.stack([p.transform.forward(u[i]) for i, p in enumerate(parameters)])
 
 
-SECANT_STEP = 0.05  # the secant gradient's half-step in the unconstrained coordinates u
-
-
-def loss_and_gradient(
-    residual_fn: Callable, parameters, gradient: str = "forward", secant_step: float = SECANT_STEP
-):
+def loss_and_gradient(residual_fn: Callable, parameters, gradient: str = "forward"):
     """u [P] -> (L(u), ∇_u L [P], J [N, P] or None, r [N] or None) with L the mean square of
     ``residual_fn`` (of values [P] in scene units), jitted; ``gradient`` "forward" (jacfwd, with
-    the Jacobian and residuals), "secant" (the loss's central secants over ±secant_step in u, and
-    J the residuals', from one batch of 2P + 1 runs split over the jax devices,
-    ``fitting.sweep.over_devices``: vmapped on an accelerator, one after another on a CPU) or
-    "reverse" (value_and_grad, without J and r)."""
+    the Jacobian and residuals), "secant" (the loss's central secants over ± each parameter's
+    ``secant_half_step``, and J the residuals', from one batch of 2P + 1 runs split over the jax
+    devices, ``fitting.sweep.over_devices``: vmapped on an accelerator, one after another on a
+    CPU) or "reverse" (value_and_grad, without J and r)."""
 
     def resid_u(u):
         return residual_fn(_to_values(parameters, u))
@@ -155,14 +151,18 @@ def loss_and_gradient(
     elif gradient == "secant":
 
         def fn(u):
-            steps = secant_step * jnp.eye(u.shape[0], dtype=u.dtype)
-            points = jnp.concatenate([u[None, :], u + steps, u - steps])
-            rs = over_devices(resid_u)(points)
+            v = _to_values(parameters, u)
+            h = jnp.stack([p.secant_half_step(v[i]) for i, p in enumerate(parameters)])
+            dv_du = jnp.stack(
+                [jax.grad(p.transform.forward)(u[i]) for i, p in enumerate(parameters)]
+            )
+            points = jnp.concatenate([v[None, :], v + jnp.diag(h), v - jnp.diag(h)])
+            rs = over_devices(residual_fn)(points)
             r, p = rs[0], u.shape[0]
-            jac = ((rs[1 : 1 + p] - rs[1 + p :]) / (2.0 * secant_step)).T
+            jac_v = ((rs[1 : 1 + p] - rs[1 + p :]) / (2.0 * h[:, None])).T
             losses = jnp.mean(rs * rs, axis=1)
-            grad = (losses[1 : 1 + p] - losses[1 + p :]) / (2.0 * secant_step)
-            return losses[0], grad, jac, r
+            grad_v = (losses[1 : 1 + p] - losses[1 + p :]) / (2.0 * h)
+            return losses[0], grad_v * dv_du, jac_v * dv_du[None, :], r
 
     elif gradient == "reverse":
 

@@ -62,14 +62,26 @@ class Bounded(NamedTuple):
 class Parameter(NamedTuple):
     """A fittable parameter: its scene-file ``name`` and ``unit``, its Params ``path``, the
     factor from the scene's unit to the leaf's (``to_leaf``: π/180 for degrees), its
-    ``transform``, and whether it acts only in ``porous`` sand."""
+    ``transform``, the secant gradient's half-step (``secant_absolute`` in the scene's unit and
+    ``secant_relative``, a share of the value: ``secant_half_step``), and whether it acts only in
+    ``porous`` sand."""
 
     name: str
     path: str
     unit: str
     to_leaf: float
     transform: Log | Bounded
+    secant_absolute: float
+    secant_relative: float
     porous: bool = False
+
+    def secant_half_step(self, value):
+        """The half-step h of the secant gradient at ``value`` (scene units; traced or not):
+        max(secant_relative · |v|, min(secant_absolute, 0.8 |v|)), the steps over which the sand
+        model's gradients are checked (±1° of φ; ±10 % of c, ±20 Pa below 200 Pa, at most 80 %
+        of c; ±10 % of κ), docs/fitting.md."""
+        v = jnp.abs(value)
+        return jnp.maximum(self.secant_relative * v, jnp.minimum(self.secant_absolute, 0.8 * v))
 
     def value(self, params: Params) -> float:
         """The parameter's value in ``params``, in the scene file's unit."""
@@ -82,11 +94,32 @@ class Parameter(NamedTuple):
 
 PARAMETERS = {
     "friction_angle": Parameter(
-        "friction_angle", "sand.friction_angle", "deg", math.pi / 180.0, Bounded(5.0, 60.0)
+        "friction_angle",
+        "sand.friction_angle",
+        "deg",
+        math.pi / 180.0,
+        Bounded(5.0, 60.0),
+        secant_absolute=1.0,
+        secant_relative=0.0,
     ),
-    "cohesion": Parameter("cohesion", "sand.cohesion", "Pa", 1.0, Log(100.0)),
+    "cohesion": Parameter(
+        "cohesion",
+        "sand.cohesion",
+        "Pa",
+        1.0,
+        Log(100.0),
+        secant_absolute=20.0,
+        secant_relative=0.1,
+    ),
     "permeability": Parameter(
-        "permeability", "sand.permeability", "m²", 1.0, Log(1.0e-10), porous=True
+        "permeability",
+        "sand.permeability",
+        "m²",
+        1.0,
+        Log(1.0e-10),
+        secant_absolute=0.0,
+        secant_relative=0.1,
+        porous=True,
     ),
 }
 

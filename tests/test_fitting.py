@@ -194,46 +194,62 @@ def test_sweep_sharded_over_four_host_devices_equals_unsharded():
     assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-3000:]
 
 
+def test_secant_half_steps_are_the_gradient_checks_steps_in_scene_units():
+    """±1° of φ; ±10 % of c, at least ±20 Pa but at most 80 % of c; ±10 % of κ."""
+    phi, c, k = (fp.PARAMETERS[n] for n in ("friction_angle", "cohesion", "permeability"))
+    assert float(phi.secant_half_step(30.0)) == pytest.approx(1.0)
+    assert [float(c.secant_half_step(v)) for v in (10.0, 25.0, 300.0)] == pytest.approx(
+        [8.0, 20.0, 30.0]
+    )
+    assert float(k.secant_half_step(2e-9)) == pytest.approx(2e-10)
+
+
 def test_secant_gradient_is_the_derivative_of_the_step_averaged_loss():
-    """For residuals linear in u the secant Jacobian is exact; for r = sin(k u) it is the
-    derivative averaged over ±δ, sin(kδ)/(kδ) times the exact one, so it ignores wiggles
-    shorter than the step."""
-    params = fp.lookup("cohesion")  # u = log(c / 100)
-    from fitting.calibrate import SECANT_STEP, loss_and_gradient
+    """For residuals linear in the value the secant Jacobian is exact; for r = sin(k c) it is
+    the derivative averaged over ±h, sin(kh)/(kh) times the exact one, so it ignores wiggles
+    shorter than the step. Both carried to u = log(c/100) by dc/du = c."""
+    from fitting.calibrate import loss_and_gradient
+
+    params = fp.lookup("cohesion")
+    k = 0.3  # [1/Pa]: a wiggle of 21 Pa
 
     def wiggly(v):
-        u = jnp.log(v[0] / 100.0)
-        return jnp.stack([u - 0.3, 0.01 * jnp.sin(200.0 * u)])
+        return jnp.stack([(v[0] - 90.0) / 100.0, 0.01 * jnp.sin(k * v[0])])
 
-    u0 = jnp.asarray([0.1], jnp.float32)
+    c0 = 10.0 * np.pi / k  # a crest of the wiggle's slope: cos(k c0) = 1
+    u0 = jnp.asarray([np.log(c0 / 100.0)], jnp.float32)
+    h = float(params[0].secant_half_step(c0))
     _, _, jac_f, _ = loss_and_gradient(wiggly, params, "forward")(u0)
     _, _, jac_s, _ = loss_and_gradient(wiggly, params, "secant")(u0)
-    assert float(jac_s[0, 0]) == pytest.approx(1.0, rel=1e-3)  # the linear part: exact
-    kd = 200.0 * SECANT_STEP
-    assert float(jac_s[1, 0]) == pytest.approx(float(jac_f[1, 0]) * np.sin(kd) / kd, abs=2e-3)
-    assert abs(float(jac_f[1, 0])) > 10 * abs(float(jac_s[1, 0]))
+    assert float(jac_s[0, 0]) == pytest.approx(c0 / 100.0, rel=1e-3)  # the linear part: exact
+    kh = k * h
+    assert float(jac_s[1, 0]) == pytest.approx(float(jac_f[1, 0]) * np.sin(kh) / kh, rel=1e-2)
+    assert abs(float(jac_f[1, 0])) > 5 * abs(float(jac_s[1, 0]))
 
 
 def test_secant_gradient_is_the_central_secant_of_the_loss_itself():
-    """With residuals that curve on the step's scale, r = ((u − 0.2)², 0.5 u³), the secant
-    gradient equals (L(u + δ) − L(u − δ))/(2δ) of L = mean r² computed by hand, and differs from
-    2 Jᵀ r(u)/N by the residuals' curvature."""
-    from fitting.calibrate import SECANT_STEP, loss_and_gradient
+    """With residuals that curve on the step's scale, r = ((φ − 27)², 0.1 (φ − 30)³)/10, the
+    secant gradient equals (L(φ + 1°) − L(φ − 1°))/2° · dφ/du of L = mean r² computed by hand,
+    and differs from 2 Jᵀ r(φ)/N by the residuals' curvature."""
+    from fitting.calibrate import loss_and_gradient
 
-    params = fp.lookup("cohesion")  # u = log(c / 100)
+    params = fp.lookup("friction_angle")
+
+    def residuals_of(phi):
+        return np.array([(phi - 27.0) ** 2, 0.1 * (phi - 30.0) ** 3]) / 10.0
 
     def curved(v):
-        u = jnp.log(v[0] / 100.0)
-        return jnp.stack([(u - 0.2) ** 2, 0.5 * u**3])
+        return jnp.stack([(v[0] - 27.0) ** 2, 0.1 * (v[0] - 30.0) ** 3]) / 10.0
 
-    def loss_of(u):
-        r = np.array([(u - 0.2) ** 2, 0.5 * u**3])
-        return float(np.mean(r * r))
+    def loss_of(phi):
+        return float(np.mean(residuals_of(phi) ** 2))
 
-    u0, d = 0.45, SECANT_STEP
-    _, grad, jac, r = loss_and_gradient(curved, params, "secant")(jnp.asarray([u0], jnp.float32))
-    by_hand = (loss_of(u0 + d) - loss_of(u0 - d)) / (2 * d)
-    assert float(grad[0]) == pytest.approx(by_hand, rel=1e-3)
+    phi0 = 28.0
+    u0 = jnp.asarray([params[0].transform.inverse(phi0)], jnp.float32)
+    dphi_du = float(jax.grad(params[0].transform.forward)(u0[0]))
+    _, grad, jac, r = loss_and_gradient(curved, params, "secant")(u0)
+    by_hand = (loss_of(phi0 + 1.0) - loss_of(phi0 - 1.0)) / 2.0 * dphi_du
+    assert float(grad[0]) == pytest.approx(by_hand, rel=2e-3)
     gauss_newton_form = float(2.0 * jac[:, 0] @ r / r.size)
     assert abs(gauss_newton_form - by_hand) > 0.02 * abs(by_hand)
 
