@@ -209,6 +209,32 @@ def test_jax_only_gives_value_and_gradient_from_the_same_arithmetic():
     assert float(grad) < 0 and abs(float(grad) - fd) <= 0.05 * abs(fd), (float(grad), fd)
 
 
+@pytest.mark.parametrize("name,term,loop,vector,pressure_on,coef", TERMS, ids=[t[0] for t in TERMS])
+def test_the_jax_loops_over_slots_and_dense_give_the_same_value_and_gradient(
+    name, term, loop, vector, pressure_on, coef
+):
+    """Config.pair_sum "scan" (a loop over neighbor slots) and "dense" (all slots at once, what
+    ``jax_only`` and the compiled passes' gradients use) sum the same pair terms in another
+    order: the same value and gradient, to rounding."""
+    s, nbr, cfg = _case(2, False, seed=12)
+    f, args = _term_pass(term, loop, vector, pressure_on, coef, s, nbr, cfg)
+    scan = cfg.replace(backend="jax", pair_sum="scan")
+    dense = cfg.replace(backend="jax", pair_sum="dense")
+    assert backends.jax_only(cfg).pair_sum == "dense"
+    want, got = f(*args, scan), f(*args, dense)
+    scale = float(jnp.max(jnp.abs(want)))
+    assert scale > 0.0, name
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=2e-6 * scale)
+    u = jnp.asarray(np.random.default_rng(2).normal(size=want.shape), jnp.float32)
+    grad = jax.jit(
+        jax.grad(lambda x, v, rho, p, c: jnp.sum(f(x, v, rho, p, c) * u), argnums=(0, 1, 2, 3)),
+        static_argnums=4,
+    )
+    for g, w in zip(grad(*args, dense), grad(*args, scan), strict=True):
+        w_scale = float(jnp.max(jnp.abs(w)))
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), atol=1e-5 * w_scale + 1e-30)
+
+
 def _random_side(cls, n: int, rng):
     """A side NamedTuple of ``cls`` with random [C] fields: velocities and tensor components about
     zero, the rest (masses, volumes, 1/ρ, potentials) positive."""

@@ -68,8 +68,13 @@ def resolve(cfg: Config, dtype=None) -> Config:
 
 
 def jax_only(cfg: Config) -> Config:
-    """``cfg`` on the JAX backend: value and gradient of a rollout from the same arithmetic."""
-    return cfg.replace(backend="jax")
+    """``cfg`` on the JAX backend: value and gradient of a rollout from the same arithmetic.
+
+    Its pair sums gather all neighbor slots at once (Config.pair_sum "dense"): reverse mode
+    through the loop over slots ("scan") stacks every slot's residuals and costs 2.4× as much
+    for one checkpointed step, 1.7× over a 1,000-step rollout (docs/benchmarks.md, the
+    gradient through a 2D sand rollout)."""
+    return cfg.replace(backend="jax", pair_sum="dense")
 
 
 def runs_compiled(cfg: Config, x) -> bool:
@@ -92,7 +97,8 @@ def compiled_pass(reference, forward):
 
     def bwd(cfg, res, cotangent):
         inputs, lists = res
-        _, vjp = jax.vjp(lambda d: reference(d, lists, cfg), inputs)
+        dense = cfg.replace(pair_sum="dense")  # its reverse mode is the cheaper (``jax_only``)
+        _, vjp = jax.vjp(lambda d: reference(d, lists, dense), inputs)
         return vjp(cotangent)[0], None
 
     with_reference_vjp = jax.custom_vjp(

@@ -307,7 +307,7 @@ class Config:
                      loops on the CPU (values; gradients from the JAX code), or "jax"; a run on
                      an accelerator or in float64 resolves "numba" to "jax"
     pair_sum         how the JAX pair sums run: "scan" (a loop over neighbor slots) or "dense"
-                     (one [C, K] gather)
+                     (one [C, K] gather); gradients run "dense" (``backends.jax_only``)
     neighbors        NeighborConfig
     sand             SandConfig
     colliders        ColliderField of the static colliders, or None (no colliders stage)
