@@ -83,9 +83,9 @@ def _add_commands(sub) -> None:
         "--gradient",
         choices=GRADIENTS,
         default="secant",
-        help="secant (default: the loss's slope over ±1° of φ, ±10 %% of c (at least ±20 Pa) and "
-        "of κ, from a batch of perturbed runs), forward mode or reverse mode (exact derivatives: the slope of a "
-        "collapse's roughness)",
+        help="secant (default: the loss's slope over ±1° of φ, ±10 %% of c (at least ±20 Pa) "
+        "and of κ, from a batch of perturbed runs), forward mode or reverse mode (exact "
+        "derivatives: the slope of a collapse's roughness)",
     )
     fit.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     sw = sub.add_parser("sweep", help="run a scene over a grid of parameter values")
