@@ -23,6 +23,8 @@ from jaxsand.core.errors import SimulationError
 from jaxsand.scene import SceneError, load_scene
 from jaxsand.scene.colliders import parse_colliders
 
+pytestmark = pytest.mark.xdist_group("colliders")  # its module fixtures run once, on one worker
+
 G = 9.81
 PHI = 30.0  # friction angle of the sand [degrees]
 DX = 0.01  # spacing [m]

@@ -15,6 +15,8 @@ import pytest
 from fitting import cli
 from jaxsand import driver, load_scene
 
+pytestmark = pytest.mark.xdist_group("fit_cli")  # one worker runs its fixture once
+
 JAXSAND = str(Path(sys.executable).with_name("jaxsand"))
 
 COLUMN = """

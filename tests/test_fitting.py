@@ -155,7 +155,8 @@ def test_sweep_equals_single_calls_in_chunks(batch):
 SHARDED = textwrap.dedent(
     """
     import os, sys
-    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+    flags = os.environ.get("XLA_FLAGS", "")
+    os.environ["XLA_FLAGS"] = flags + " --xla_force_host_platform_device_count=4"
     import jax, numpy as np
     sys.path.insert(0, {tests!r})
     from test_sand_plastic_gradients import small_collapse
@@ -287,6 +288,7 @@ def wet_run(tmp_path_factory):
     return out, scene
 
 
+@pytest.mark.xdist_group("fitting_wet_run")  # the fixture runs once
 def test_a_porous_run_is_a_target_with_its_absorbed_water(wet_run):
     """A porous run's target holds the absorbed water's profile, whose area is the water the
     sand holds (Σ m_f / ρ_w, over floor points that reach past the walls); the fit's residuals
@@ -314,6 +316,7 @@ def test_a_porous_run_is_a_target_with_its_absorbed_water(wet_run):
     assert size[3] > size[1], size
 
 
+@pytest.mark.xdist_group("fitting_wet_run")  # the fixture runs once
 def test_permeability_and_absorbed_targets_need_porous_sand(wet_run):
     from fitting.problem import make_problem, profile_grid
     from jaxsand import load_scene
@@ -346,6 +349,7 @@ def test_wetting_depth_and_absorbed_fraction_of_a_known_state():
     assert float(wetting_depth(x, kind, jnp.zeros(4), 0.2)) == 0.0
 
 
+@pytest.mark.xdist_group("fitting_wet_run")  # the fixture runs once
 def test_a_problem_from_jittered_starts_stacks_their_residuals(wet_run):
     """With starts = 2 the residuals are those of the two jittered starts (the same at every
     call: common random numbers) one after the other, the second's those of a one-start problem

@@ -45,6 +45,8 @@ from jaxsand.core.errors import check
 from jaxsand.core.params import Params
 from jaxsand.core.state import FREE, SAND, State, release
 
+pytestmark = pytest.mark.xdist_group("sand_validation")  # one worker runs each cached case once
+
 G = 9.81
 RHO_SAND = 1600.0
 

@@ -16,6 +16,8 @@ from jaxsand.core.params import make_params
 from jaxsand.core.state import SAND, WATER
 from jaxsand.physics import coupling, pores
 
+pytestmark = pytest.mark.xdist_group("wet_sand")  # one worker runs its fixture once
+
 WIDTH, HEIGHT, DX = 0.04, 0.12, 0.01
 C_CAP = 1000.0  # Pa; Rankine: H_c = 4 c tan(60°)/(ρ g) = 0.44 m at the peak, 0 dry
 
