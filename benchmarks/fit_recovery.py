@@ -14,6 +14,7 @@ the fitted value ± the Gauss–Newton std, the error, the error in stds, the st
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 import tempfile
@@ -166,6 +167,10 @@ def cli_time(optimizer: str, gradient: str, steps: int, folder: Path) -> None:
     proc = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     print(proc.stdout.strip(), proc.stderr.strip()[-2000:])
+    result = json.loads((folder / "cli" / "fit" / "result.json").read_text())
+    for step, (values, loss) in enumerate(zip(result["path"], result["loss"], strict=True)):
+        print(f"step {step}: " + ", ".join(f"{n} {v:.4f}" for n, v in values.items())
+              + f", loss {loss:.3g}")  # fmt: skip
     print(f"jaxsand fit ({optimizer}, {gradient}, 1058 particles, from {start}): wall {wall:.0f} s")
 
 
