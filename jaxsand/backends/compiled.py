@@ -22,10 +22,12 @@ from __future__ import annotations
 import functools
 import hashlib
 import inspect
+import math
 import threading
 import types
 
 import jax
+import jax.numpy as jnp
 import numba
 import numpy as np
 
@@ -121,6 +123,67 @@ def as3(a, fill=0) -> np.ndarray:
     if a.shape[1] == 3:
         return a
     return np.concatenate([a, np.full((a.shape[0], 3 - a.shape[1]), fill, a.dtype)], axis=1)
+
+
+_ALONE = 1 << 16  # elements: an array this large is passed as it is, not copied into a buffer
+
+
+def _layout(leaves) -> list:
+    """How ``callback`` joins leaves (arrays or ShapeDtypeStructs): [(key, [(leaf index, shape)])],
+    one entry per dtype (key its name) and one per leaf of more than _ALONE elements (key
+    ("alone", index))."""
+    groups: dict = {}
+    for k, a in enumerate(leaves):
+        key = ("alone", k) if math.prod(a.shape) > _ALONE else jnp.dtype(a.dtype).name
+        groups.setdefault(key, []).append((k, a.shape))
+    return list(groups.items())
+
+
+def _join(leaves, layout, xp) -> list:
+    """The leaves as the buffers of ``layout``, by the array module ``xp`` (numpy or jax.numpy)."""
+    return [
+        xp.asarray(leaves[items[0][0]])
+        if key[0] == "alone"
+        else xp.concatenate([xp.ravel(xp.asarray(leaves[k], key)) for k, _ in items])
+        for key, items in layout
+    ]
+
+
+def _split(buffers, layout) -> list:
+    """The leaves back from the buffers of ``layout`` (views of them)."""
+    leaves = {}
+    for buf, (key, items) in zip(buffers, layout, strict=True):
+        start = 0
+        for k, shape in items:
+            size = math.prod(shape)
+            leaves[k] = buf if key[0] == "alone" else buf[start : start + size].reshape(shape)
+            start += size
+    return [leaves[k] for k in range(len(leaves))]
+
+
+def callback(host, out, *args):
+    """``jax.pure_callback(host, out, *args, vmap_method="sequential")`` with the leaves of args
+    and of the result passed as one flat buffer per dtype (arrays of more than _ALONE elements as
+    they are): each operand of a host callback costs about 30 µs, as much as the loops of a
+    small scene (docs/benchmarks.md, the step of a small scene)."""
+    leaves, tree = jax.tree.flatten(args)
+    layout = _layout([jnp.asarray(a) for a in leaves])
+    out_leaves, out_tree = jax.tree.flatten(out)
+    out_layout = _layout(out_leaves)
+    out_buffers = [
+        out_leaves[items[0][0]]
+        if key[0] == "alone"
+        else jax.ShapeDtypeStruct((sum(math.prod(shape) for _, shape in items),), key)
+        for key, items in out_layout
+    ]
+
+    def joined_host(*buffers):
+        result = host(*jax.tree.unflatten(tree, _split([np.asarray(b) for b in buffers], layout)))
+        return _join(jax.tree.leaves(result), out_layout, np)
+
+    buffers = _join(leaves, layout, jnp)
+    joined = jax.pure_callback(joined_host, out_buffers, *buffers, vmap_method="sequential")
+    return jax.tree.unflatten(out_tree, _split(joined, out_layout))
 
 
 # --------------------------------------------------------------------------------------------
@@ -349,4 +412,4 @@ def run_terms(terms, inputs, lists, kc, cfg, vector: bool):
 
     shape = inputs.x.shape if vector else inputs.x.shape[:1] + ((width,) if width else ())
     out = jax.ShapeDtypeStruct(shape, inputs.x.dtype)
-    return jax.pure_callback(host, out, inputs, lists, kc, vmap_method="sequential")
+    return callback(host, out, inputs, lists, kc)

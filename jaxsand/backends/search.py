@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numba
 import numpy as np
 
-from .compiled import _F, _JIT, _LOCK, as3
+from .compiled import _F, _JIT, _LOCK, as3, callback
 
 
 @numba.njit(parallel=True, **_JIT)
@@ -93,7 +93,7 @@ def build(x, alive, cfg):
         jax.ShapeDtypeStruct((), jnp.int32),
         jax.ShapeDtypeStruct((), jnp.int32),
     )
-    return jax.pure_callback(host, out, x, alive, vmap_method="sequential")
+    return callback(host, out, x, alive)
 
 
 @numba.njit(**_JIT)
@@ -152,4 +152,4 @@ def find_images(x, alive, h, cfg, sets: np.ndarray):
         jax.ShapeDtypeStruct((rows, cfg.dim), x.dtype),
         jax.ShapeDtypeStruct((), jnp.int32),
     )
-    return jax.pure_callback(host, out, x, alive, h, vmap_method="sequential")
+    return callback(host, out, x, alive, h)
