@@ -303,3 +303,60 @@ def test_each_tensor_term_has_the_same_value_and_gradient_on_both_backends(
     for g, w in zip(jax.tree.leaves(got_g), jax.tree.leaves(want_g), strict=True):
         w_scale = float(jnp.max(jnp.abs(w)))
         np.testing.assert_allclose(np.asarray(g), np.asarray(w), atol=1e-4 * w_scale + 1e-30)
+
+
+def test_a_callback_gets_every_argument_back_as_it_was_passed():
+    """``compiled.callback`` joins the leaves of its arguments and result into one buffer per dtype
+    (a large array as it is): the host sees every array with its shape, dtype and values, the
+    caller gets the result's, under jit and vmap."""
+    from jaxsand.backends.compiled import _ALONE, callback
+
+    rng = np.random.default_rng(3)
+    args = (
+        {"x": jnp.asarray(rng.normal(size=(5, 2)), jnp.float32), "s": jnp.float32(2.5)},
+        (jnp.arange(7, dtype=jnp.int32), jnp.asarray([True, False, True])),
+        jnp.asarray(rng.normal(size=_ALONE + 1), jnp.float32),  # passed alone
+    )
+    seen = {}
+
+    def host(a, b, big):
+        seen.update(x=a["x"], s=a["s"], i=b[0], m=b[1], big=big)
+        return a["x"].sum(1) * a["s"], (b[0][::-1] + 1, ~b[1], big[:3])
+
+    out_shape = (
+        jax.ShapeDtypeStruct((5,), jnp.float32),
+        (
+            jax.ShapeDtypeStruct((7,), jnp.int32),
+            jax.ShapeDtypeStruct((3,), jnp.bool_),
+            jax.ShapeDtypeStruct((3,), jnp.float32),
+        ),
+    )
+    got = jax.jit(lambda *a: callback(host, out_shape, *a))(*args)
+    for k, want in zip(["s", "x", "i", "m", "big"], jax.tree.leaves(args), strict=True):
+        assert seen[k].shape == want.shape and seen[k].dtype == want.dtype, k
+        np.testing.assert_array_equal(seen[k], np.asarray(want))
+    np.testing.assert_allclose(got[0], np.asarray(args[0]["x"]).sum(1) * 2.5, rtol=1e-6)
+    np.testing.assert_array_equal(got[1][0], np.arange(7)[::-1] + 1)
+    np.testing.assert_array_equal(got[1][1], [False, True, False])
+    np.testing.assert_array_equal(got[1][2], np.asarray(args[2])[:3])
+    batch = jnp.asarray([1.0, 2.0, 3.0], jnp.float32)
+    batched = jax.vmap(lambda c: callback(host, out_shape, {**args[0], "s": c}, *args[1:])[0])
+    np.testing.assert_allclose(
+        batched(batch), np.asarray(args[0]["x"]).sum(1)[None] * np.asarray(batch)[:, None],
+        rtol=1e-6,
+    )  # fmt: skip
+
+
+def test_a_loop_on_one_thread_gives_the_sums_of_all_threads(monkeypatch):
+    """Below SERIAL_ROWS wanted rows a loop runs on one thread (``compiled.threads``); the sums
+    are the same bit for bit whichever way the rows are shared out."""
+    from jaxsand.backends import compiled
+
+    s, nbr, cfg = _case(2, False)
+    assert compiled.threads(10) == 1
+    f, inputs = _term_pass(*TERMS[2][1:], s, nbr, cfg)
+    serial = np.asarray(jax.jit(f, static_argnums=4)(*inputs, cfg))
+    monkeypatch.setattr(compiled, "SERIAL_ROWS", 0)
+    parallel = np.asarray(jax.jit(f, static_argnums=4)(*inputs, cfg))
+    np.testing.assert_array_equal(serial, parallel)
+    assert np.abs(serial).max() > 0

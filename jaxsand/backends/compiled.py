@@ -34,6 +34,9 @@ import numpy as np
 from ..core.formula import FORMULAS
 
 _LOCK = threading.Lock()  # numba's thread pool serves one caller at a time
+# Below this many rows a loop runs on one thread: starting the others costs more than they save
+# (docs/benchmarks.md, the step of a small scene).
+SERIAL_ROWS = 1024
 # Reassociation lets a sum over neighbors be vectorised; no flag assumes finite values, so a NaN
 # still propagates to the step's NaN check.
 _JIT = dict(cache=True, error_model="numpy", fastmath={"reassoc", "contract", "nsz"})
@@ -111,6 +114,11 @@ def specialise(template, term, uniform: bool, vector: bool = False, width: int =
     kind += f"_width{width}" if width else ""
     fn.__qualname__ = f"{template.__name__}_{term.__name__}_{kind}_{digest}"
     return numba.njit(parallel=True, **_JIT)(fn)
+
+
+def threads(rows: int) -> int:
+    """The threads a loop over ``rows`` rows runs on: one below SERIAL_ROWS, else all."""
+    return 1 if rows < SERIAL_ROWS else numba.config.NUMBA_NUM_THREADS
 
 
 # --------------------------------------------------------------------------------------------
@@ -393,6 +401,7 @@ def run_terms(terms, inputs, lists, kc, cfg, vector: bool):
         rows = np.flatnonzero(wanted)  # the loops share the wanted rows out evenly
         total = None
         with _LOCK:
+            numba.set_num_threads(threads(rows.shape[0]))
             for t, loop in loops:
                 if t.loop == "neighbors" and width:
                     out = loop(x, kc, nbr, rows, side, coef)

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numba
 import numpy as np
 
-from .compiled import _F, _JIT, _LOCK, as3, callback
+from .compiled import _F, _JIT, _LOCK, as3, callback, threads
 
 
 @numba.njit(parallel=True, **_JIT)
@@ -82,6 +82,7 @@ def build(x, alive, cfg):
 
     def host(x, alive):
         with _LOCK:
+            numba.set_num_threads(threads(x.shape[0]))
             nbr, k, m = _build(
                 as3(x), np.asarray(alive), lower, edge, shape, r2_max,
                 cfg.neighbors.capacity, cfg.neighbors.cell_capacity,
