@@ -35,7 +35,7 @@ from ..core.formula import FORMULAS
 
 _LOCK = threading.Lock()  # numba's thread pool serves one caller at a time
 # Below this many rows a loop runs on one thread: starting the others costs more than they save
-# (docs/benchmarks.md, the step of a small scene).
+# (docs/benchmarks.md, "Small scenes").
 SERIAL_ROWS = 1024
 # Reassociation lets a sum over neighbors be vectorised; no flag assumes finite values, so a NaN
 # still propagates to the step's NaN check.
@@ -173,7 +173,7 @@ def callback(host, out, *args):
     """``jax.pure_callback(host, out, *args, vmap_method="sequential")`` with the leaves of args
     and of the result passed as one flat buffer per dtype (arrays of more than _ALONE elements as
     they are): each operand of a host callback costs about 30 µs, as much as the loops of a
-    small scene (docs/benchmarks.md, the step of a small scene)."""
+    small scene (docs/benchmarks.md, "Small scenes")."""
     leaves, tree = jax.tree.flatten(args)
     layout = _layout([jnp.asarray(a) for a in leaves])
     out_leaves, out_tree = jax.tree.flatten(out)
