@@ -5,10 +5,10 @@ Two backends compute the same pair formulas (``jaxsand.core.formula``):
   "jax"    the JAX loops of ``jaxsand.sph.pairs``: any platform and precision; value and gradient
            come from the same arithmetic;
   "numba"  the compiled parallel loops of ``jaxsand.backends.compiled``, called from jitted code
-           through ``jax.pure_callback``: CPU and float32 only. A pass's value comes from the
-           compiled loop and its gradient from the vjp of the JAX loop over the same formulas
-           (``jax.custom_vjp``); ``jax.vmap`` runs the loop once per batch member, ``jax.jvp``
-           is not available.
+           through ``jax.pure_callback`` (``compiled.callback``): CPU and float32 only. A
+           pass's value comes from the compiled loop and its gradient from the vjp of the JAX
+           loop over the same formulas (``jax.custom_vjp``); ``jax.vmap`` runs the loop once
+           per batch member, ``jax.jvp`` is not available.
 
 The gradient contract. Under "numba" a value and its gradient agree to rounding (2e-6 of the
 scale of a pass), not bit for bit, and a discrete decision of the dynamics (a neighbor list

@@ -11,10 +11,12 @@ the index form, ``jaxsand.sph.pairs``) and accumulate; a pass specialises them t
 its module (``jaxsand.core.formula``), compiled with the vocabulary rebound to scalars.
 
 The loops run in parallel over the wanted particles (``PassLists.rows``, shared out evenly by
-numba's prange; the other rows are zero), read each neighbor once, stop at the end of a list and
-are vectorised over the neighbors; they are written for three dimensions (2D arrays are padded
-with a zero third coordinate) and in float32. Compiled code is cached on disk under a name that
-carries a hash of the formulas' sources, so that an edited formula is compiled again.
+numba's prange, on one thread below SERIAL_ROWS of them; the other rows are zero), read each
+neighbor once, stop at the end of a list and are vectorised over the neighbors; they are written
+for three dimensions (2D arrays are padded with a zero third coordinate) and in float32. Their
+arguments and results cross into the host as one flat buffer per dtype (``callback``).
+Compiled code is cached on disk under a name that carries a hash of the formulas' sources, so
+that an edited formula is compiled again.
 """
 
 from __future__ import annotations
