@@ -349,7 +349,7 @@ def test_a_callback_gets_every_argument_back_as_it_was_passed():
 
 def test_a_loop_on_one_thread_gives_the_sums_of_all_threads(monkeypatch):
     """Below SERIAL_ROWS wanted rows a loop runs on one thread (``compiled.threads``); the sums
-    are the same bit for bit whichever way the rows are shared out."""
+    are the same bit for bit however the rows are split among threads."""
     from jaxsand.backends import compiled
 
     s, nbr, cfg = _case(2, False)
