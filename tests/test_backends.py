@@ -308,7 +308,7 @@ def test_each_tensor_term_has_the_same_value_and_gradient_on_both_backends(
 def test_a_callback_gets_every_argument_back_as_it_was_passed():
     """``compiled.callback`` joins the leaves of its arguments and result into one buffer per dtype
     (a large array as it is): the host sees every array with its shape, dtype and values, the
-    caller gets the result's, under jit and vmap."""
+    caller gets the result's, under jit and vmap; a result unlike the declared one is an error."""
     from jaxsand.backends.compiled import _ALONE, callback
 
     rng = np.random.default_rng(3)
@@ -339,6 +339,9 @@ def test_a_callback_gets_every_argument_back_as_it_was_passed():
     np.testing.assert_array_equal(got[1][0], np.arange(7)[::-1] + 1)
     np.testing.assert_array_equal(got[1][1], [False, True, False])
     np.testing.assert_array_equal(got[1][2], np.asarray(args[2])[:3])
+    wrong = (jax.ShapeDtypeStruct((5,), jnp.int32), out_shape[1])  # the host gives float32
+    with pytest.raises(Exception, match="returned float32"):
+        jax.block_until_ready(jax.jit(lambda *a: callback(host, wrong, *a))(*args))
     batch = jnp.asarray([1.0, 2.0, 3.0], jnp.float32)
     batched = jax.vmap(lambda c: callback(host, out_shape, {**args[0], "s": c}, *args[1:])[0])
     np.testing.assert_allclose(

@@ -189,7 +189,15 @@ def callback(host, out, *args):
 
     def joined_host(*buffers):
         result = host(*jax.tree.unflatten(tree, _split([np.asarray(b) for b in buffers], layout)))
-        return _join(jax.tree.leaves(result), out_layout, np)
+        result = [np.asarray(r) for r in jax.tree.leaves(result)]
+        for k, (got, want) in enumerate(zip(result, out_leaves, strict=True)):
+            if got.shape != tuple(want.shape) or got.dtype != want.dtype:
+                raise RuntimeError(
+                    f"host callback {getattr(host, '__qualname__', host)} returned {got.dtype}"
+                    f"{list(got.shape)} as result {k}, declared {jnp.dtype(want.dtype)}"
+                    f"{list(want.shape)}"
+                )
+        return _join(result, out_layout, np)
 
     buffers = _join(leaves, layout, jnp)
     joined = jax.pure_callback(joined_host, out_buffers, *buffers, vmap_method="sequential")
