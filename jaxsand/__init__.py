@@ -9,6 +9,10 @@ from .core.xla import set_cpu_flags
 
 set_cpu_flags()  # before jax starts its CPU client (jaxsand.core.xla)
 
+from .core.heap import release_after_compiles  # noqa: E402
+
+release_after_compiles()  # a long compile's freed memory back to the system (jaxsand.core.heap)
+
 from . import pipeline, rollout  # noqa: E402
 from .core.errors import SimulationError  # noqa: E402
 from .core.params import Config, Params, make_params  # noqa: E402

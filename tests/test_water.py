@@ -147,6 +147,22 @@ def test_uniform_support_path_equals_the_shooting_gathering_average():
     assert np.all(np.abs(np.asarray(total)) < 1e-4 * np.asarray(scale))
 
 
+def test_a_sand_only_config_leaves_the_water_passes_out_and_says_so_if_water_appears(tiny_dict):
+    from jaxsand import load_scene
+    from jaxsand.core.errors import SimulationError, check
+
+    tiny_dict["body"] = tiny_dict["body"][1:]  # the sand cylinder only
+    scene = load_scene(tiny_dict)
+    assert scene.cfg.water is False and scene.cfg.sand.enabled is True
+    s, nbrs, diag = ro.initialize_jit(scene.state, scene.params, scene.cfg)
+    s, nbrs, diag = ro.advance_jit(s, nbrs, scene.params, scene.cfg, 3)
+    check(diag, scene.cfg)
+    wet = s._replace(kind=s.kind.at[0].set(WATER))
+    _, _, diag = ro.advance_jit(wet, nbrs, scene.params, scene.cfg, 1)
+    with pytest.raises(SimulationError, match="water=True"):
+        check(diag, scene.cfg)
+
+
 def test_a_water_only_config_leaves_the_sand_stage_out_and_says_so_if_sand_appears(tiny_dict):
     from jaxsand import load_scene
     from jaxsand.core.errors import SimulationError, check

@@ -73,8 +73,10 @@ def jax_only(cfg: Config) -> Config:
     Its pair sums gather all neighbor slots at once (Config.pair_sum "dense"): reverse mode
     through the loop over slots ("scan") stacks every slot's residuals and costs 2.4× as much
     for one checkpointed step, 1.7× over a 1,000-step rollout (docs/benchmarks.md, the
-    gradient through a 2D sand rollout)."""
-    return cfg.replace(backend="jax", pair_sum="dense")
+    gradient through a 2D sand rollout). Its stages run the materials its switches name without
+    a cond on their presence (Config.skip_absent False): reverse mode through those conds
+    copied every residual of the branch out of it and filled a zero for each in the other."""
+    return cfg.replace(backend="jax", pair_sum="dense", skip_absent=False)
 
 
 def runs_compiled(cfg: Config, x) -> bool:

@@ -310,6 +310,14 @@ class Config:
                      (one [C, K] gather); gradients run "dense" (``backends.jax_only``)
     neighbors        NeighborConfig
     sand             SandConfig
+    water            the state may hold water; False leaves the water force pass and the
+                     coupling out of the compiled step (``load_scene`` sets it where no body is
+                     water and the sand is not porous; a flag if water appears anyway)
+    skip_absent      stages skip a material the state does not hold, by a lax.cond on its
+                     presence (``core.sweep.if_present``); False runs them as the switches
+                     say. Reverse mode through such a cond stores the taken branch's residuals
+                     as the cond's outputs, copied out of it, and the other branch fills them
+                     with zeros; ``backends.jax_only`` turns it off
     colliders        ColliderField of the static colliders, or None (no colliders stage)
     porous           PorousConfig
     """
@@ -327,6 +335,8 @@ class Config:
     pair_sum: str = "scan"
     neighbors: NeighborConfig = NeighborConfig()
     sand: SandConfig = SandConfig()
+    water: bool = True
+    skip_absent: bool = True
     colliders: ColliderField | None = None
     porous: PorousConfig = PorousConfig()
 

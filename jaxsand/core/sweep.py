@@ -8,6 +8,8 @@ batch of runs (``fitting.sweep``, the secant gradients of ``fitting.calibrate``)
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import jax
 import jax.numpy as jnp
 
@@ -23,3 +25,18 @@ def shared_over_sweep(flag: jnp.ndarray) -> jnp.ndarray:
         return jax.lax.pmax(flag.astype(jnp.int32), SWEEP_AXIS) > 0
     except NameError:  # no vmapped axis of that name is bound
         return flag
+
+
+def if_present(present: jnp.ndarray, run: Callable, skip: Callable, cfg):
+    """``run()`` where ``present`` (a material is in the state), else ``skip()`` (the same
+    structure): a lax.cond on ``present`` shared over a sweep under Config.skip_absent, ``run()``
+    alone without it.
+
+    Reverse mode through the cond costs more than running the branch: the cond's forward returns
+    the taken branch's residuals, copied out of it, and the other branch fills a zero for each.
+    One step of a 2D sand column of 5,000 particles had 1,003 copies in its reverse-mode
+    program, 517 without the sand stage's cond (docs/benchmarks.md, the gradient through a 2D
+    sand rollout)."""
+    if not cfg.skip_absent:
+        return run()
+    return jax.lax.cond(shared_over_sweep(present), run, skip)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 
 from ..backends import PassInputs, PassLists, Term
@@ -13,7 +12,7 @@ from ..core.context import Context, stage
 from ..core.formula import F, formula
 from ..core.params import Config, Params
 from ..core.state import SAND, WATER, State
-from ..core.sweep import shared_over_sweep
+from ..core.sweep import if_present
 from ..sph.pairs import pair_pass
 from .water import pair_acceleration, safe_support
 
@@ -92,21 +91,26 @@ def water_force_on_sand(state: State, nbr, rho, p, params: Params, cfg: Config) 
 def stage_fn(ctx: Context):
     """ctx.acc on sand rows += the reaction of water's pair forces (``water_force_on_sand``)
     divided by the mass (with its absorbed water); with porous sand (PorousConfig.enabled), every
-    row += ``drag_acceleration``; skipped unless both materials are present."""
-    s = ctx.state
+    row += ``drag_acceleration``; skipped unless both materials are present, left out of the
+    compiled step unless the Config has both (Config.water, SandConfig.enabled)."""
+    s, cfg = ctx.state, ctx.cfg
+    if not (cfg.water and cfg.sand.enabled):
+        return ctx, None
     sand = s.kind == SAND
     both = jnp.any(s.kind == WATER) & jnp.any(sand)
-    force = jax.lax.cond(
-        shared_over_sweep(both),
-        lambda: water_force_on_sand(s, ctx.nbrs.nbr, s.rho, ctx.p, ctx.params, ctx.cfg),
+    force = if_present(
+        both,
+        lambda: water_force_on_sand(s, ctx.nbrs.nbr, s.rho, ctx.p, ctx.params, cfg),
         lambda: jnp.zeros_like(s.x),
+        cfg,
     )
     m = jnp.where(sand, s.mass + s.absorbed, 1.0)
     acc = ctx.acc + jnp.where(sand[:, None], force / m[:, None], 0.0)
-    if ctx.cfg.porous.enabled:
-        acc = acc + jax.lax.cond(
+    if cfg.porous.enabled:
+        acc = acc + if_present(
             both,
-            lambda: drag_acceleration(s, ctx.nbrs.nbr, ctx.params, ctx.cfg),
+            lambda: drag_acceleration(s, ctx.nbrs.nbr, ctx.params, cfg),
             lambda: jnp.zeros_like(s.x),
+            cfg,
         )
     return ctx._replace(acc=acc), None

@@ -23,7 +23,7 @@ from ..core.errors import needed
 from ..core.formula import F, formula, maximum, minimum
 from ..core.params import Config, Params
 from ..core.state import SAND, WATER, State
-from ..core.sweep import shared_over_sweep
+from ..core.sweep import if_present
 from ..sph.kernels import ETA2
 from ..sph.pairs import pair_pass
 
@@ -289,6 +289,14 @@ def _image_overflow(diag, cfg) -> str:
 
 
 IMAGE_OVERFLOW = new_flag("image overflow", _image_overflow)
+WATER_LEFT_OUT = new_flag(
+    "water left out",
+    lambda diag, cfg: (
+        "the state holds water but its Config was built without the water force pass "
+        "(Config.water = False, as load_scene sets for scenes without water bodies or porous "
+        "sand); build the Config with water=True"
+    ),
+)
 
 
 @stage("densities")
@@ -299,7 +307,8 @@ def densities_stage(ctx: Context):
     rho = density(s, ctx.nbrs.nbr, images, params, cfg)
     compression = jnp.where(s.kind == WATER, rho / params.water.density - 1.0, -1.0)
     report = DensityReport(
-        flags=set_if(images.needed > cfg.image_rows, IMAGE_OVERFLOW),
+        flags=set_if(images.needed > cfg.image_rows, IMAGE_OVERFLOW)
+        | set_if(jnp.any(s.kind == WATER) & (not cfg.water), WATER_LEFT_OUT),
         wall_images=images.needed,
         max_compression=jax.lax.stop_gradient(jnp.max(compression)),
     )
@@ -309,12 +318,16 @@ def densities_stage(ctx: Context):
 
 @stage("water_forces")
 def forces_stage(ctx: Context):
-    """ctx.acc on water rows: ``water_acceleration`` (zero elsewhere; skipped without water)."""
+    """ctx.acc on water rows: ``water_acceleration`` (zero elsewhere; skipped without water, left
+    out of the compiled step under Config.water = False)."""
     s = ctx.state
     water = s.kind == WATER
-    acc = jax.lax.cond(
-        shared_over_sweep(jnp.any(water)),
+    if not ctx.cfg.water:
+        return ctx._replace(acc=jnp.zeros_like(s.x)), None
+    acc = if_present(
+        jnp.any(water),
         lambda: water_acceleration(s, ctx.nbrs.nbr, ctx.images, s.rho, ctx.p, ctx.params, ctx.cfg),
         lambda: jnp.zeros_like(s.x),
+        ctx.cfg,
     )
     return ctx._replace(acc=jnp.where(water[:, None], acc, 0.0)), None

@@ -36,7 +36,7 @@ from ..core.params import (
     SandConfig,
     make_params,
 )
-from ..core.state import SAND, State, empty_state
+from ..core.state import SAND, WATER, State, empty_state
 from ..physics.sand.elastoplastic import wave_speed, youngs_modulus_for
 from ..sph.timestep import stable_dt
 from .bodies import lattice_density, mesh_infos, parse_bodies, sample
@@ -242,6 +242,7 @@ def _build(data: dict, default_name: str, base: Path | None = None) -> Scene:
     steps_per_frame = max(1, math.ceil(frame_every / dt * (1.0 - 1e-9)))
     n_frames = math.ceil(duration / frame_every * (1.0 - 1e-9))
 
+    porous_sand = bool(porous) and bool(np.any(kind == SAND))
     cfg = Config(
         dim=dim,
         capacity=capacity,
@@ -254,8 +255,9 @@ def _build(data: dict, default_name: str, base: Path | None = None) -> Scene:
         pair_sum=pair_sum,
         neighbors=NeighborConfig(skin=skin),
         sand=SandConfig(enabled=bool(np.any(kind == SAND)), model=model, smooth_yield=smooth_yield),
+        water=bool(np.any(kind == WATER)) or porous_sand,
         colliders=field,
-        porous=PorousConfig(enabled=bool(porous) and bool(np.any(kind == SAND))),
+        porous=PorousConfig(enabled=porous_sand),
     )
     cfg = resolve(_search_sizes(cfg, neighbor_capacity, cell_capacity))
     cfg = cfg.replace(neighbors={"wall_capacity": wall_capacity or _wall_rows(cfg, x)})

@@ -31,7 +31,7 @@ from ...core.diagnostics import LAST, MAX, OR, new_flag, set_if
 from ...core.formula import formula
 from ...core.params import Config, Params
 from ...core.state import SAND, State
-from ...core.sweep import shared_over_sweep
+from ...core.sweep import if_present
 from ...sph.kernels import w as kernel_w
 from ...sph.operators import corrected_gradient, symmetric_divergence
 from ...sph.pairs import pair_pass
@@ -274,12 +274,13 @@ def plastic_stage(ctx: Context):
     without sand."""
     s = ctx.state
     sand = s.kind == SAND
-    forces, report = jax.lax.cond(
-        shared_over_sweep(jnp.any(sand)),
+    forces, report = if_present(
+        jnp.any(sand),
         lambda: elastoplastic.elastoplastic_forces(
             s, ctx.nbrs.nbr, ctx.images, ctx.acc, ctx.params, ctx.cfg, ctx.pore
         ),
         lambda: elastoplastic.no_plastic(s),
+        ctx.cfg,
     )
     acc = jnp.where(sand[:, None], forces.acceleration, ctx.acc)
     return ctx._replace(state=s._replace(stress=forces.stress), acc=acc), report
@@ -300,10 +301,11 @@ def stage_fn(ctx: Context):
         return ctx, report._replace(flags=set_if(jnp.any(sand), SAND_LEFT_OUT))
     if cfg.sand.model == "elastoplastic":
         return plastic_stage(ctx)
-    forces, report = jax.lax.cond(
-        shared_over_sweep(jnp.any(sand)),
+    forces, report = if_present(
+        jnp.any(sand),
         lambda: sand_forces(s, ctx.nbrs.nbr, ctx.images, s.rho, ctx.acc, ctx.params, cfg),
         lambda: no_sand(s),
+        cfg,
     )
     acc = jnp.where(sand[:, None], forces.acceleration, ctx.acc)
     rigid = (forces.rigid_weight, forces.rigid, forces.labels)
