@@ -129,8 +129,8 @@ def main() -> None:
     params = scene.params
     nbr = nbrs.nbr
     as_water = state._replace(kind=jnp.where(state.kind == SAND, WATER, state.kind))
-    step = jax.jit(lambda q: pipeline.step(q, nbrs, params, cfg))
-    t_sand, t_water = timed(step, state), timed(step, as_water)
+    step = jax.jit(lambda q, c: pipeline.step(q, nbrs, params, c), static_argnums=1)
+    t_sand, t_water = timed(step, state, cfg), timed(step, as_water, cfg.replace(water=True))
     images = water.wall_images(state, cfg)
     rho = water.density(state, nbr, images, params, cfg)
     p = law.sand_pressure(rho, params, cfg)

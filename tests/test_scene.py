@@ -13,6 +13,7 @@ import jaxsand
 from jaxsand import scene as scene_mod
 from jaxsand.core.errors import raised
 from jaxsand.core.params import make_params
+from jaxsand.physics import water
 from jaxsand.rollout import initialize_jit
 from jaxsand.scene import DEFAULT_SCENE, SceneError, load_scene
 from jaxsand.sph.timestep import stable_dt
@@ -268,10 +269,12 @@ def test_mass_calibration_gives_rest_density(dim, material):
             ],
         }
     )
-    state, _, diag = initialize_jit(s.state, s.params, s.cfg)
+    state, nbrs, diag = initialize_jit(s.state, s.params, s.cfg)
     assert raised(diag) == 0
+    # the summation density (6) itself: a step of elastoplastic sand alone does not read it
+    summed = water.density(state, nbrs.nbr, water.wall_images(state, s.cfg), s.params, s.cfg)
     kind = np.asarray(state.kind)
-    x, rho = np.asarray(state.x)[kind > 0], np.asarray(state.rho)[kind > 0]
+    x, rho = np.asarray(state.x)[kind > 0], np.asarray(summed)[kind > 0]
     h = s.cfg.support
     interior = np.all((x > 0.05 + h) & (x < 0.05 + side - h), axis=-1)
     assert interior.sum() >= 16

@@ -163,6 +163,27 @@ def test_a_sand_only_config_leaves_the_water_passes_out_and_says_so_if_water_app
         check(diag, scene.cfg)
 
 
+def test_elastoplastic_sand_alone_does_not_read_the_summation_density(tiny_dict):
+    """Without water the step skips the density sum (``water.reads_summation_density``); the
+    sand's motion and stress are those of the step that sums it and runs the water stages."""
+    from jaxsand import load_scene
+
+    tiny_dict["body"] = tiny_dict["body"][1:]  # the sand cylinder only
+    scene = load_scene(tiny_dict)
+    assert not water.reads_summation_density(scene.cfg)
+    runs = []
+    for cfg in (scene.cfg, scene.cfg.replace(water=True)):
+        s, nbrs, _ = ro.initialize_jit(scene.state, scene.params, cfg)
+        s, _, _ = ro.advance_jit(s, nbrs, scene.params, cfg, 40)
+        runs.append(s)
+    (a, b), moved = runs, float(jnp.max(jnp.abs(runs[0].v)))
+    assert moved > 1e-3
+    np.testing.assert_allclose(np.asarray(a.x), np.asarray(b.x), atol=1e-7)
+    np.testing.assert_allclose(np.asarray(a.stress), np.asarray(b.stress), rtol=1e-5, atol=1e-3)
+    sand = np.asarray(a.kind) > 0
+    assert not np.allclose(np.asarray(b.rho)[sand], np.asarray(a.rho)[sand])  # b summed it
+
+
 def test_a_water_only_config_leaves_the_sand_stage_out_and_says_so_if_sand_appears(tiny_dict):
     from jaxsand import load_scene
     from jaxsand.core.errors import SimulationError, check

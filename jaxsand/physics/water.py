@@ -299,12 +299,25 @@ WATER_LEFT_OUT = new_flag(
 )
 
 
+def reads_summation_density(cfg: Config) -> bool:
+    """Whether a step reads the summation density (6): water's equation of state does, and so
+    does the clusters model's sand pressure. The elastoplastic law's volumes are those of the
+    rest density (``physics.sand.elastoplastic``), so in a scene of that sand alone
+    (Config.water False) the sum would go unread."""
+    return cfg.water or (cfg.sand.enabled and cfg.sand.model == "clusters")
+
+
 @stage("densities")
 def densities_stage(ctx: Context):
-    """The wall images, eq. (6) and eq. (7): ctx.images, state.rho, ctx.p."""
+    """The wall images, eq. (6) and eq. (7): ctx.images, state.rho, ctx.p. Where the step does
+    not read the summation density (``reads_summation_density``), state.rho stays the rest
+    density the scene gave it."""
     s, cfg, params = ctx.state, ctx.cfg, ctx.params
     images = wall_images(s, cfg)
-    rho = density(s, ctx.nbrs.nbr, images, params, cfg)
+    if reads_summation_density(cfg):
+        rho = density(s, ctx.nbrs.nbr, images, params, cfg)
+    else:
+        rho = s.rho
     compression = jnp.where(s.kind == WATER, rho / params.water.density - 1.0, -1.0)
     report = DensityReport(
         flags=set_if(images.needed > cfg.image_rows, IMAGE_OVERFLOW)
