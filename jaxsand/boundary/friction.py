@@ -29,6 +29,7 @@ def floor_friction(x, v, wall_acc, dt, friction, cfg: Config) -> jnp.ndarray:
     hi = jnp.asarray(cfg.upper, x.dtype)
     reach = WALL_CONTACT * cfg.spacing
     out = v
+    tangential = 1.0 - jnp.eye(cfg.dim, dtype=v.dtype)  # row a: the velocity off axis a
     for a in range(cfg.dim):
         for sign, face in ((1.0, lo[a]), (-1.0, hi[a])):
             dist = sign * (x[:, a] - face)
@@ -37,7 +38,7 @@ def floor_friction(x, v, wall_acc, dt, friction, cfg: Config) -> jnp.ndarray:
             jn = dt * jnp.maximum(sign * wall_acc[:, a], 0.0)
             jn = jn + jnp.where(crossing, jnp.maximum(-vn, 0.0), 0.0)
             jn = jnp.where(dist < reach, jn, 0.0)
-            out = out + coulomb_friction(out.at[:, a].set(0.0), jn, friction)
+            out = out + coulomb_friction(out * tangential[a], jn, friction)
     return out - v
 
 

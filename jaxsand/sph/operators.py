@@ -136,11 +136,11 @@ def symmetric_components(a: jnp.ndarray) -> tuple:
 
 
 def symmetric_tensor(cols: jnp.ndarray, dim: int) -> jnp.ndarray:
-    """[C, 6] components (``SYMMETRIC``) -> [C, dim, dim]."""
-    out = jnp.zeros(cols.shape[:1] + (3, 3), cols.dtype)
-    for k, (p, q) in enumerate(SYMMETRIC):
-        out = out.at[:, p, q].set(cols[:, k]).at[:, q, p].set(cols[:, k])
-    return out[:, :dim, :dim]
+    """[C, 6] components (``SYMMETRIC``) -> [C, dim, dim]. Stacked, not scattered: a chain of
+    indexed writes cost more than the rest of the corrected gradient under reverse mode."""
+    k = {pq: n for n, pq in enumerate(SYMMETRIC)}
+    rows = [[cols[:, k.get((p, q), k.get((q, p)))] for q in range(dim)] for p in range(dim)]
+    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
 
 
 def correction_matrix(b: jnp.ndarray) -> jnp.ndarray:

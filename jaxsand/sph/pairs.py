@@ -87,14 +87,25 @@ def components(a: jnp.ndarray) -> tuple:
     return tuple(a[..., k] if k < a.shape[-1] else zero for k in range(3))
 
 
+def _stacked(out):
+    """A tensor term's tuple of components as one array [..., width]; any other outcome as it
+    is."""
+    return jnp.stack(out, axis=-1) if isinstance(out, tuple) else out
+
+
 def _columns(fn, cols, mode: str):
-    """Σ over the columns of cols [R, K] of fn(col) ([R] indices -> [R, ...]): a scan over
-    the K columns, or all at once ("dense")."""
+    """Σ over the columns of cols [R, K] of fn(col) ([R] indices -> [R, ...], or a tuple of
+    [R] components -> [R, width]): a scan over the K columns, or all at once ("dense"). Dense,
+    each component is summed on its own before they are stacked, so that no [R, K, width]
+    array is made (nor stored for reverse mode)."""
     if mode == "dense":
-        return jnp.sum(fn(cols), axis=1)
-    col0 = jax.eval_shape(fn, cols[:, 0])
+        out = fn(cols)
+        if isinstance(out, tuple):
+            return jnp.stack([jnp.sum(c, axis=1) for c in out], axis=-1)
+        return jnp.sum(out, axis=1)
+    col0 = jax.eval_shape(lambda c: _stacked(fn(c)), cols[:, 0])
     init = jnp.zeros(col0.shape, col0.dtype)
-    acc, _ = jax.lax.scan(lambda acc, col: (acc + fn(col), None), init, cols.T)
+    acc, _ = jax.lax.scan(lambda acc, col: (acc + _stacked(fn(col)), None), init, cols.T)
     return acc
 
 
@@ -117,8 +128,7 @@ def neighbor_sum(term, x, v, h, nbr, side, coef, cfg, include_self: bool = False
         vx = jnp.sum(v_ij * x_ij, axis=-1)
         w, f, hbar = _kernel(pair_distance(r2), ks, ii, j, cfg.uniform_support)
         if width:
-            out = term(ii, j, *components(x_ij), r2, w, f, hbar, sp, coef)
-            return jnp.stack(out, axis=-1)
+            return tuple(term(ii, j, *components(x_ij), r2, w, f, hbar, sp, coef))
         return _assemble(term(ii, j, r2, vx, w, f, hbar, sp, coef), x_ij, v_ij)
 
     total = _columns(contribution, nbr, cfg.pair_sum)
@@ -161,9 +171,8 @@ def image_sum(term, x, h, nbr, images, side, coef, cfg, vector: bool = False, wi
         z_j, z_image = xp[j][..., up], image[..., up]
         if width:
             fl = jnp.broadcast_to(fl, x_ij.shape)
-            out = term(ii, j, *components(x_ij), r2, w, f, hbar, z_j, z_image,
-                       *components(fl), sp, coef)  # fmt: skip
-            return jnp.stack(out, axis=-1)
+            return tuple(term(ii, j, *components(x_ij), r2, w, f, hbar, z_j, z_image,
+                              *components(fl), sp, coef))  # fmt: skip
         out = term(ii, j, r2, w, f, hbar, z_j, z_image, sp, coef)
         return out[..., None] * x_ij if vector else out
 

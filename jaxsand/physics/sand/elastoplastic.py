@@ -86,7 +86,7 @@ def embed3(a: jnp.ndarray) -> jnp.ndarray:
     """[..., d, d] -> [..., 3, 3]: a 2D tensor as the in-plane block of a plane-strain one."""
     if a.shape[-1] == 3:
         return a
-    return jnp.zeros(a.shape[:-2] + (3, 3), a.dtype).at[..., :2, :2].set(a)
+    return jnp.pad(a, [(0, 0)] * (a.ndim - 2) + [(0, 1), (0, 1)])
 
 
 def _eye3(like: jnp.ndarray) -> jnp.ndarray:
