@@ -147,22 +147,6 @@ def test_uniform_support_path_equals_the_shooting_gathering_average():
     assert np.all(np.abs(np.asarray(total)) < 1e-4 * np.asarray(scale))
 
 
-def test_a_sand_only_config_leaves_the_water_passes_out_and_says_so_if_water_appears(tiny_dict):
-    from jaxsand import load_scene
-    from jaxsand.core.errors import SimulationError, check
-
-    tiny_dict["body"] = tiny_dict["body"][1:]  # the sand cylinder only
-    scene = load_scene(tiny_dict)
-    assert scene.cfg.water is False and scene.cfg.sand.enabled is True
-    s, nbrs, diag = ro.initialize_jit(scene.state, scene.params, scene.cfg)
-    s, nbrs, diag = ro.advance_jit(s, nbrs, scene.params, scene.cfg, 3)
-    check(diag, scene.cfg)
-    wet = s._replace(kind=s.kind.at[0].set(WATER))
-    _, _, diag = ro.advance_jit(wet, nbrs, scene.params, scene.cfg, 1)
-    with pytest.raises(SimulationError, match="water=True"):
-        check(diag, scene.cfg)
-
-
 def test_elastoplastic_sand_alone_does_not_read_the_summation_density(tiny_dict):
     """Without water the step skips the density sum (``water.reads_summation_density``); the
     sand's motion and stress are those of the step that sums it and runs the water stages."""
@@ -184,18 +168,29 @@ def test_elastoplastic_sand_alone_does_not_read_the_summation_density(tiny_dict)
     assert not np.allclose(np.asarray(b.rho)[sand], np.asarray(a.rho)[sand])  # b summed it
 
 
-def test_a_water_only_config_leaves_the_sand_stage_out_and_says_so_if_sand_appears(tiny_dict):
+@pytest.mark.parametrize(
+    "bodies, left_out, intruder, message",
+    [
+        (slice(None, 1), lambda cfg: not cfg.sand.enabled, "sand", "enabled"),
+        (slice(1, None), lambda cfg: not cfg.water and cfg.sand.enabled, "water", "water=True"),
+    ],
+    ids=["water alone: no sand stage", "sand alone: no water passes"],
+)
+def test_a_config_leaves_an_absent_material_out_and_says_so_if_it_appears(
+    tiny_dict, bodies, left_out, intruder, message
+):
     from jaxsand import load_scene
     from jaxsand.core.errors import SimulationError, check
     from jaxsand.core.state import SAND
 
-    tiny_dict["body"] = tiny_dict["body"][:1]  # the water column only
+    tiny_dict["body"] = tiny_dict["body"][bodies]  # the water column, or the sand cylinder
     scene = load_scene(tiny_dict)
-    assert scene.cfg.sand.enabled is False
+    assert left_out(scene.cfg)
     s, nbrs, diag = ro.initialize_jit(scene.state, scene.params, scene.cfg)
     s, nbrs, diag = ro.advance_jit(s, nbrs, scene.params, scene.cfg, 3)
     check(diag, scene.cfg)
-    sandy = s._replace(kind=s.kind.at[0].set(SAND))
-    _, _, diag = ro.advance_jit(sandy, nbrs, scene.params, scene.cfg, 1)
-    with pytest.raises(SimulationError, match="enabled"):
+    kind = {"sand": SAND, "water": WATER}[intruder]
+    mixed = s._replace(kind=s.kind.at[0].set(kind))
+    _, _, diag = ro.advance_jit(mixed, nbrs, scene.params, scene.cfg, 1)
+    with pytest.raises(SimulationError, match=message):
         check(diag, scene.cfg)
