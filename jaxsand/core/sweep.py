@@ -35,8 +35,8 @@ def if_present(present: jnp.ndarray, run: Callable, skip: Callable, cfg):
     Reverse mode through the cond costs more than running the branch: the cond's forward returns
     the taken branch's residuals, copied out of it, and the other branch fills a zero for each.
     One step of a 2D sand column of 5,000 particles had 1,003 copies in its reverse-mode
-    program, 517 without the sand stage's cond (docs/benchmarks.md, the gradient through a 2D
-    sand rollout)."""
+    program with the materials' conds and 130 without them (docs/benchmarks.md, the gradient
+    through a 2D sand rollout)."""
     if not cfg.skip_absent:
         return run()
     return jax.lax.cond(shared_over_sweep(present), run, skip)
