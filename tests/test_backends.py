@@ -365,23 +365,18 @@ def test_a_loop_on_one_thread_gives_the_sums_of_all_threads(monkeypatch):
     assert np.abs(serial).max() > 0
 
 
-def test_the_steps_with_and_without_the_presence_conds_give_the_same_value_and_gradient():
+def test_the_steps_with_and_without_the_presence_conds_are_the_same():
     """``jax_only`` runs the stages of the materials its switches name without a cond on their
     presence (Config.skip_absent False, for the cost of reverse mode through a cond); with water
-    and sand both present, the steps, and their gradient, are those with the conds."""
+    and sand both present, its steps are those with the conds (its gradient is checked against
+    a central difference in ``test_jax_only_gives_value_and_gradient_from_the_same_arithmetic``)."""
     s, _, cfg = _case(2, True, seed=6)
     one = backends.jax_only(cfg)
     assert one.skip_absent is False
-    branching = one.replace(skip_absent=True)
     s, nbrs, _ = ro.initialize(s, PARAMS, one)
-
-    def energy(mu, c):
-        p = PARAMS._replace(water=PARAMS.water._replace(viscosity=mu))
-        out, _, _ = ro.advance(s, nbrs, p, c, 5)
-        return jnp.sum(out.mass * jnp.sum(out.v**2, axis=-1))
-
-    run = jax.jit(jax.value_and_grad(energy), static_argnums=1)
-    mu = PARAMS.water.viscosity
-    (v1, g1), (v0, g0) = run(mu, one), run(mu, branching)
-    assert abs(float(v1) - float(v0)) <= 1e-6 * abs(float(v0))
-    assert float(g0) != 0.0 and abs(float(g1) - float(g0)) <= 1e-5 * abs(float(g0))
+    ends = [ro.advance_jit(s, nbrs, PARAMS, c, 5)[0] for c in (one, one.replace(skip_absent=True))]
+    moved = float(jnp.max(jnp.abs(ends[0].x - s.x)))
+    assert moved > 0.0
+    for field in ("x", "v", "rho"):
+        a, b = (np.asarray(getattr(e, field)) for e in ends)
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7 * float(np.max(np.abs(b))))
