@@ -19,12 +19,13 @@ import argparse
 import collections
 import gzip
 import json
-import math
 import re
 import resource
 import tempfile
 import time
 from pathlib import Path
+
+from sand_gradient_cost import runout_loss
 
 
 def kernel_times(fn, arg, steps: int) -> tuple[collections.Counter, collections.Counter]:
@@ -72,28 +73,7 @@ def main():
     import jax
     import numpy as np
 
-    from fitting.profiles import smooth_runout
-    from fitting.runs import frames
-    from jaxsand import load_scene
-    from jaxsand.core.params import with_leaf
-    from jaxsand.core.state import SAND
-
-    across = round(math.sqrt(2.0 * args.particles))
-    dx = 0.2 / across
-    scene = load_scene(
-        {
-            "domain": {"dim": 2, "lower": [0, 0], "upper": [0.6, 0.125], "spacing": dx},
-            "time": {"duration": 1.0, "frame_every": 1.0},
-            "sand": {"friction_angle": 30.0, "cohesion": 100.0},
-            "body": [{"material": "sand", "shape": "box", "lower": [0, 0], "upper": [0.2, 0.1]}],
-        }
-    )
-
-    def loss(c):
-        fr = frames(scene, with_leaf(scene.params, "sand.cohesion", c), args.steps, args.save_every)
-        return smooth_runout(fr.x[-1], fr.kind[-1], SAND, dx)
-
-    n = int(np.sum(np.asarray(scene.state.kind) == SAND))
+    loss, n = runout_loss(args.particles, args.steps, args.save_every)
     print(f"{n} particles, {args.steps} steps, a frame every {args.save_every}")
     for label, fn in (("forward", jax.jit(loss)), ("gradient", jax.jit(jax.grad(loss)))):
         jax.block_until_ready(fn(100.0))

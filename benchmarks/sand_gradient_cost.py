@@ -21,8 +21,10 @@ import sys
 import time
 
 
-def measure(particles: int, steps: int, save_every: int, repeat: int, mode: str) -> dict:
-    import jax
+def runout_loss(particles: int, steps: int, save_every: int):
+    """(loss of the cohesion c [Pa], number of sand particles): the smooth runout of the last
+    frame of ``steps`` steps (a Frame every ``save_every``) of a 2D bed-and-column scene of about
+    ``particles`` elastoplastic particles, on the JAX backend end to end."""
     import numpy as np
 
     from fitting.profiles import smooth_runout
@@ -46,6 +48,14 @@ def measure(particles: int, steps: int, save_every: int, repeat: int, mode: str)
         fr = frames(scene, with_leaf(scene.params, "sand.cohesion", c), steps, save_every)
         return smooth_runout(fr.x[-1], fr.kind[-1], SAND, dx)
 
+    return loss, int(np.sum(np.asarray(scene.state.kind) == SAND))
+
+
+def measure(particles: int, steps: int, save_every: int, repeat: int, mode: str) -> dict:
+    import jax
+    import numpy as np
+
+    loss, n = runout_loss(particles, steps, save_every)
     fn = jax.jit(loss) if mode == "forward" else jax.jit(jax.grad(loss))
     jax.block_until_ready(fn(100.0))
     times = []
@@ -53,7 +63,6 @@ def measure(particles: int, steps: int, save_every: int, repeat: int, mode: str)
         t0 = time.perf_counter()
         jax.block_until_ready(fn(100.0))
         times.append(time.perf_counter() - t0)
-    n = int(np.sum(np.asarray(scene.state.kind) == SAND))
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # MB
     return {"particles": n, "steps": steps, "mode": mode, "s": float(np.median(times)), "mb": rss}
 
