@@ -3,9 +3,11 @@ memory against the number of steps.
 
 A 2D bed-and-column scene of about ``--particles`` elastoplastic sand particles runs ``--steps``
 steps (``fitting.runs.frames``, the JAX backend end to end, a Frame every ``--save-every`` steps);
-the loss is the smooth runout of the last frame. Each measurement runs in a fresh process so that
-its peak resident memory (ru_maxrss) is its own. Prints the median over ``--repeat`` runs after
-the warm-up of the forward and of the gradient, their ratio, and the peak memory of each.
+the loss is the smooth runout of the last frame. The times come from one process that, after the
+warm-up of both, runs the forward and the gradient in turn ``--repeat`` times: their medians and
+the ratio of the medians, measured side by side (the forward's time moves by up to ±15 % between
+processes). The peak resident memory (ru_maxrss) of each comes from a fresh process of its own,
+which runs it once after its warm-up.
 
     python benchmarks/sand_gradient_cost.py --particles 5000 --steps 1000,2000,4000
 """
@@ -52,19 +54,28 @@ def runout_loss(particles: int, steps: int, save_every: int):
 
 
 def measure(particles: int, steps: int, save_every: int, repeat: int, mode: str) -> dict:
+    """mode "forward" or "gradient": that function's peak memory [MB] after its warm-up and one
+    call; "times": the medians [s] of ``repeat`` calls of each, in turn after both warm-ups."""
     import jax
     import numpy as np
 
     loss, n = runout_loss(particles, steps, save_every)
-    fn = jax.jit(loss) if mode == "forward" else jax.jit(jax.grad(loss))
-    jax.block_until_ready(fn(100.0))
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
+    fns = {"forward": jax.jit(loss), "gradient": jax.jit(jax.grad(loss))}
+    if mode != "times":
+        jax.block_until_ready(fns[mode](100.0))
+        jax.block_until_ready(fns[mode](100.0))
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        return {"particles": n, "steps": steps, "mode": mode, "mb": rss}
+    times = {name: [] for name in fns}
+    for fn in fns.values():
         jax.block_until_ready(fn(100.0))
-        times.append(time.perf_counter() - t0)
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # MB
-    return {"particles": n, "steps": steps, "mode": mode, "s": float(np.median(times)), "mb": rss}
+    for _ in range(repeat):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(100.0))
+            times[name].append(time.perf_counter() - t0)
+    medians = {name: float(np.median(t)) for name, t in times.items()}
+    return {"particles": n, "steps": steps, "mode": mode, **medians}
 
 
 def main():
@@ -81,7 +92,7 @@ def main():
         return
     rows = []
     for steps in (int(s) for s in args.steps.split(",")):
-        for mode in ("forward", "gradient"):
+        for mode in ("times", "forward", "gradient"):
             cmd = [sys.executable, __file__, "--particles", str(args.particles),
                    "--save-every", str(args.save_every), "--repeat", str(args.repeat),
                    "--one", str(steps), mode]  # fmt: skip
@@ -91,10 +102,11 @@ def main():
     print("\n| steps | forward [s] | gradient [s] | ratio | forward MB | gradient MB |")
     print("|---|---|---|---|---|---|")
     for steps in sorted({r["steps"] for r in rows}):
-        f = next(r for r in rows if r["steps"] == steps and r["mode"] == "forward")
-        g = next(r for r in rows if r["steps"] == steps and r["mode"] == "gradient")
-        print(f"| {steps} | {f['s']:.2f} | {g['s']:.2f} | {g['s'] / f['s']:.2f} | "
-              f"{f['mb']:.0f} | {g['mb']:.0f} |")  # fmt: skip
+        of = {r["mode"]: r for r in rows if r["steps"] == steps}
+        t = of["times"]
+        print(f"| {steps} | {t['forward']:.2f} | {t['gradient']:.2f} | "
+              f"{t['gradient'] / t['forward']:.2f} | {of['forward']['mb']:.0f} | "
+              f"{of['gradient']['mb']:.0f} |")  # fmt: skip
     print(f"({rows[0]['particles']} particles)")
 
 
