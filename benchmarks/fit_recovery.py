@@ -5,7 +5,8 @@ joint ``jaxsand fit`` of the ≥ 1,000-particle column.
 The scene is examples/sand_column_fit_2d.toml at ``--spacing`` (the CLI case at its own 0.0043 m,
 1058 particles). A target is the run at the true values (φ 32°, c 80 Pa), its height profiles at
 0.1, 0.2, 0.3 and 0.4 s; the fit starts 8° and 30–50 % off. Prints one row per case: the start,
-the fitted value ± the Gauss–Newton std, the error, the error in stds, the steps and the wall time.
+the fitted value ± the Gauss–Newton std (with the scatter of ``--std-starts`` jittered runs at
+the result, ``fitting.calibrate``), the error, the error in stds, the steps and the wall time.
 
     python benchmarks/fit_recovery.py --spacing 0.01 --optimizer gauss-newton
     python benchmarks/fit_recovery.py --cli      # the wall time of `jaxsand fit` (acceptance b)
@@ -48,10 +49,17 @@ def make_target(spacing, folder: Path) -> Path:
     return folder / "target"
 
 
-def recover(case, spacing: float, ratio: float, optimizer: str, gradient: str, steps: int, folder):
+def recover(case, spacing, ratio, optimizer, gradient, steps: int, folder, std_starts: int = 8):
     from fitting import parameters as fp
     from fitting.calibrate import calibrate, make_optimizer
-    from fitting.problem import checked, densities_of, make_problem, profile_grid, residuals
+    from fitting.problem import (
+        checked,
+        densities_of,
+        make_problem,
+        profile_grid,
+        residuals,
+        start_replicates,
+    )
     from fitting.targets import from_run
     from jaxsand import load_scene
 
@@ -64,9 +72,11 @@ def recover(case, spacing: float, ratio: float, optimizer: str, gradient: str, s
     params = fp.lookup(names)
     problem = make_problem(scene, params, from_run(target_dir, bins, width, densities_of(scene)))
     problem = checked(problem, [start[n] for n in names])
+    floor = start_replicates(problem, std_starts) if std_starts else None
     fit = calibrate(lambda v: residuals(problem, v), params, start, max_steps=steps,
                     optimizer=make_optimizer(optimizer, 0.1, steps, 1.0), gradient=gradient,
-                    n_independent=problem.n_independent, progress=False)  # fmt: skip
+                    n_independent=problem.n_independent, replicates=floor,
+                    progress=False)  # fmt: skip
     rows = []
     for n in names:
         err = fit.values[n] - TRUE[n]
@@ -182,6 +192,12 @@ def main():
     ap.add_argument("--gradient", default="forward")
     ap.add_argument("--cases", default="phi,c,joint")
     ap.add_argument("--ratios", default="1,1.5")
+    ap.add_argument(
+        "--std-starts",
+        type=int,
+        default=8,
+        help="jittered runs at the result whose scatter the std adds (0: none)",
+    )
     ap.add_argument("--secants", action="store_true", help="only the secant check")
     ap.add_argument("--cli", action="store_true", help="only the wall time of `jaxsand fit`")
     args = ap.parse_args()
@@ -198,9 +214,8 @@ def main():
           "steps | wall [s] |\n|---|---|---|---|---|---|---|---|---|---|---|")  # fmt: skip
     for case in args.cases.split(","):
         for ratio in (float(r) for r in args.ratios.split(",")):
-            for r in recover(
-                case, args.spacing, ratio, args.optimizer, args.gradient, args.steps, folder
-            ):
+            for r in recover(case, args.spacing, ratio, args.optimizer, args.gradient,
+                             args.steps, folder, args.std_starts):  # fmt: skip
                 print("| " + " | ".join(f"{v:.4g}" if isinstance(v, float) else str(v)
                                         for v in r) + " |", flush=True)  # fmt: skip
 

@@ -32,6 +32,16 @@ over n independent residuals, Cov = σ² (JᵀJ)⁻¹: the per-point variance Σ
 information JᵀJ/σ²_point of N_total points discounted to that of n. The profiles' points are
 correlated by their smoothing, so n is the number of independent values
 (``Problem.n_independent``), not the number of points.
+
+That σ² counts the misfit only. A target made by the model itself from the same start is met
+almost exactly at the optimum, and the std would be near zero; yet the fitted values move by
+tenths of a degree when the collapse starts from particles moved by a thousandth of a spacing
+(the loss is rough on that scale, docs/fitting.md). With ``replicates`` (values -> residuals
+[K, N] of K runs at the result from jittered starts, ``fitting.problem.start_replicates``), each
+run's residuals give the minimum of the linear model, shifted by δθ_k = (JᵀJ)⁻¹ Jᵀ (r_k − r̄);
+their covariance over the K runs (unbiased) is the scatter a jittered start puts into the fit,
+and Cov = σ² (JᵀJ)⁻¹ + Cov_K(δθ). Against measured profiles, whose misfit already holds one
+start's share of that scatter, the sum counts it twice: it errs on the wide side.
 """
 
 from __future__ import annotations
@@ -53,13 +63,15 @@ from .sweep import over_devices
 
 class Calibration(NamedTuple):
     """The outcome of ``calibrate``: ``values`` and ``std`` {name: scene units}, the
-    ``residuals`` [N] at the values, the ``loss``
-    at each step, the ``path`` of values at each step [{name: value}], the ``steps`` taken,
-    whether it ``converged`` (stopped early), the ``skipped`` non-finite steps, the wall time."""
+    ``residuals`` [N] at the values, ``std_starts`` {name: scene units}: the part of the std
+    from the scatter of the replicate runs (None without ``replicates``), the ``loss`` at each
+    step, the ``path`` of values at each step [{name: value}], the ``steps`` taken, whether it
+    ``converged`` (stopped early), the ``skipped`` non-finite steps, the wall time."""
 
     values: dict[str, float]
     std: dict[str, float]
     residuals: np.ndarray
+    std_starts: dict[str, float] | None
     loss: list[float]
     path: list[dict[str, float]]
     steps: int
@@ -175,15 +187,33 @@ def loss_and_gradient(residual_fn: Callable, parameters, gradient: str = "forwar
     return jax.jit(fn)
 
 
-def gauss_newton_std(jacobian, residuals, n_independent: float | None = None) -> np.ndarray:
+def start_scatter(jacobian, replicates) -> np.ndarray:
+    """Cov_K(δθ) [P, P]: the covariance over K ≥ 2 replicate runs (residuals [K, N]) of the
+    minimum of the residuals' linear model (Jacobian [N, P]), δθ_k = (JᵀJ)⁻¹ Jᵀ (r_k − r̄)
+    (module docstring)."""
+    jac, reps = np.asarray(jacobian, np.float64), np.asarray(replicates, np.float64)
+    if reps.ndim != 2 or reps.shape[0] < 2 or reps.shape[1] != jac.shape[0]:
+        raise ValueError(
+            f"replicates must be residuals [K >= 2, {jac.shape[0]}], got {list(reps.shape)}"
+        )
+    shifts = (np.linalg.pinv(jac.T @ jac) @ jac.T @ (reps - reps.mean(axis=0)).T).T
+    return np.atleast_2d(np.cov(shifts, rowvar=False, ddof=1))
+
+
+def gauss_newton_std(
+    jacobian, residuals, n_independent: float | None = None, replicates=None
+) -> np.ndarray:
     """The Gauss–Newton standard deviations [P] of the parameters from the residuals' Jacobian
     [N, P] (with respect to the parameters in scene units) and values [N] at the result (module
-    docstring), with n_independent independent residuals (default: all N)."""
+    docstring), with n_independent independent residuals (default: all N), plus the scatter of
+    the ``replicates`` [K, N] (``start_scatter``) where given."""
     jac, r = np.asarray(jacobian, np.float64), np.asarray(residuals, np.float64)
     n_total, p = jac.shape
     n = n_total if n_independent is None else n_independent
     sigma2 = float(r @ r) / max(n - p, 1.0)
     cov = sigma2 * np.linalg.pinv(jac.T @ jac)
+    if replicates is not None:
+        cov = cov + start_scatter(jac, replicates)
     return np.sqrt(np.maximum(np.diag(cov), 0.0))
 
 
@@ -201,6 +231,7 @@ def calibrate(
     xtol: float = 1e-3,
     gradient: str = "forward",
     n_independent: float | None = None,
+    replicates: Callable | None = None,
     progress: bool = True,
     callback: Callable | None = None,
 ) -> Calibration:
@@ -208,8 +239,10 @@ def calibrate(
 
     ``init`` {name: value} in scene units (each checked by its transform); ``optimizer`` an
     optax transformation of the unconstrained coordinates (default ``default_optimizer``); at
-    most ``max_steps`` steps, stopping early (module docstring). ``callback(step, values, loss)``
-    is called after each step. Returns a Calibration."""
+    most ``max_steps`` steps, stopping early (module docstring). ``replicates(values [P]) -> [K,
+    N]``, run once at the result, adds the scatter of jittered starts to the std (module
+    docstring).
+    ``callback(step, values, loss)`` is called after each step. Returns a Calibration."""
     t0 = time.perf_counter()
     parameters = tuple(parameters)
     for p in parameters:
@@ -262,10 +295,17 @@ def calibrate(
     # the covariance in u (well scaled: a permeability's dv/du is ~1e-9), carried to the values
     # by the linearisation v(u) (the delta method): std_v = |dv/du| std_u
     std = gauss_newton_std(jac_u, r, n_independent) * np.abs(dv_du)
+    std_starts = None
+    if replicates is not None:
+        reps = np.asarray(jax.jit(replicates)(jnp.asarray(values, jnp.float32)))
+        std = gauss_newton_std(jac_u, r, n_independent, reps) * np.abs(dv_du)
+        scatter = np.sqrt(np.maximum(np.diag(start_scatter(jac_u, reps)), 0.0)) * np.abs(dv_du)
+        std_starts = dict(zip(names, scatter.tolist(), strict=True))
     return Calibration(
         values=dict(zip(names, values.tolist(), strict=True)),
         std=dict(zip(names, std.tolist(), strict=True)),
         residuals=np.asarray(r),
+        std_starts=std_starts,
         loss=losses,
         path=path,
         steps=len(losses),

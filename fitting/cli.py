@@ -7,11 +7,12 @@
 ``fit`` starts from the scene file's values (or ``--init``), compares the height profile of each
 material (and of the water porous sand holds) at every target time (a ``jaxsand run`` output
 folder or a CSV of measured profiles, ``fitting.targets``) and writes FIT/result.json
-``{"params", "std", "loss", ...}`` in the scene file's units, FIT/loss.png and
-FIT/profiles.png. ``sweep`` runs the scene once per set of its grid (``fitting.sweep``), writes
-SWEEP/sweep.csv (one row per set: the parameters, the runout, the centroid and the final height
-of the sand, or of the water in a scene without sand) and SWEEP/heatmap.png. Bad input exits
-with status 1 and a one-line message.
+``{"params", "std", "std_starts", "loss", ...}`` in the scene file's units, FIT/loss.png and
+FIT/profiles.png; the std counts the misfit and the scatter of runs at the result from
+``--std-starts`` jittered starts (``fitting.calibrate``). ``sweep`` runs the scene once per set of
+its grid (``fitting.sweep``), writes SWEEP/sweep.csv (one row per set: the parameters, the runout,
+the centroid and the final height of the sand, or of the water in a scene without sand) and
+SWEEP/heatmap.png. Bad input exits with status 1 and a one-line message.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ from .problem import (
     make_problem,
     profile_grid,
     residuals,
+    start_replicates,
 )
 from .profiles import centroid, smooth_runout
 from .runs import frames
@@ -86,6 +88,14 @@ def _add_commands(sub) -> None:
         help="secant (default: the loss's slope over ±1° of φ, ±10 %% of c (at least ±20 Pa) "
         "and of κ, from a batch of perturbed runs), forward mode or reverse mode (exact "
         "derivatives: the slope of a collapse's roughness)",
+    )
+    fit.add_argument(
+        "--std-starts",
+        type=int,
+        default=8,
+        metavar="K",
+        help="runs at the result from K starts jittered by 1e-3 spacing, whose scatter the std "
+        "adds to the misfit's (8; 0: the misfit's alone)",
     )
     fit.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     sw = sub.add_parser("sweep", help="run a scene over a grid of parameter values")
@@ -153,6 +163,8 @@ def _target(path: str, scene):
 def fit(args: argparse.Namespace) -> int:
     """``jaxsand fit``; returns the exit status."""
     try:
+        if args.std_starts == 1 or args.std_starts < 0:
+            raise ValueError(f"--std-starts must be 0 or at least 2, got {args.std_starts}")
         scene = load_scene(args.scene)
         parameters = fp.lookup(args.params)
         init = _starts(parameters, scene, args.init)
@@ -161,6 +173,7 @@ def fit(args: argparse.Namespace) -> int:
             p.transform.check(p.name, init[p.name])
         starts = _start_grid(parameters, init, args.start_grid) if args.start_grid else None
         problem = checked(problem, [init[p.name] for p in parameters])
+        replicates = start_replicates(problem, args.std_starts) if args.std_starts else None
         if starts is not None:
             init = _best_start(problem, starts, quiet=args.quiet)
     except (SceneError, ValueError, SimulationError) as e:
@@ -175,11 +188,13 @@ def fit(args: argparse.Namespace) -> int:
         max_steps=args.steps,
         gradient=args.gradient,
         n_independent=problem.n_independent,
+        replicates=replicates,
         progress=not args.quiet,
     )
     summary = {
         "params": result.values,
         "std": result.std,
+        "std_starts": result.std_starts,
         "loss": result.loss,
         "units": {p.name: p.unit for p in parameters},
         "init": init,

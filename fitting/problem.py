@@ -35,6 +35,7 @@ from jaxsand.scene import Scene
 
 from .parameters import Parameter, apply, check_scene
 from .runs import frames, jittered
+from .sweep import over_devices
 from .targets import MATERIALS, Target, floor_bins, material_profile
 
 SMOOTHING = 2.0  # the profiles' Gaussian width in initial spacings (fitting.profiles)
@@ -185,18 +186,43 @@ def simulated_profiles(problem: Problem, params: Params, state=None) -> jnp.ndar
     )
 
 
-def residuals(problem: Problem, values) -> jnp.ndarray:
-    """r(θ) [M·F·B], or [K·M·F·B] from K starts: simulated minus target profiles over
-    ``problem.scale``, for the parameters at ``values`` [P] (scene units)."""
+def start_residuals(problem: Problem, values, state=None) -> jnp.ndarray:
+    """r(θ) [M·F·B] of one run from ``state`` (default: the scene's): simulated minus target
+    profiles over ``problem.scale``, for the parameters at ``values`` [P] (scene units)."""
     params = apply(problem.scene.params, problem.parameters, values)
     target = jnp.asarray(problem.target.profiles, jnp.float32)
+    return ((simulated_profiles(problem, params, state) - target) / problem.scale).ravel()
 
-    def from_start(state):
-        return ((simulated_profiles(problem, params, state) - target) / problem.scale).ravel()
 
+def residuals(problem: Problem, values) -> jnp.ndarray:
+    """r(θ) [M·F·B], or [K·M·F·B] from K starts (``start_residuals``)."""
     if problem.starts == 1:
-        return from_start(None)
-    return jax.lax.map(from_start, jittered_starts(problem)).ravel()
+        return start_residuals(problem, values)
+    runs = jax.lax.map(lambda s: start_residuals(problem, values, s), jittered_starts(problem))
+    return runs.ravel()
+
+
+def start_replicates(problem: Problem, starts: int = 8):
+    """values [P] -> r [K, M·F·B]: the residuals (``start_residuals``) of the runs at ``values``
+    from K = ``starts`` starts jittered by ``JITTER`` spacing (those of a K-start problem),
+    split over the jax devices (``fitting.sweep.over_devices``), whose scatter ``calibrate`` adds
+    to its std. The problem must run from one start (a K-start problem's residuals hold that
+    scatter already); K < 2 is a ValueError."""
+    if problem.starts != 1:
+        raise ValueError(f"replicates of a problem of {problem.starts} starts; use one start")
+    if int(starts) != starts or starts < 2:
+        raise ValueError(f"a scatter needs at least 2 jittered starts, got {starts!r}")
+    scene = problem.scene
+    keys = jax.random.split(jax.random.PRNGKey(JITTER_SEED), int(starts))
+
+    def replicates(values):
+        def one(k):
+            state = jittered(scene.state, scene.cfg.spacing, JITTER, keys[k])
+            return start_residuals(problem, values, state)
+
+        return over_devices(one)(jnp.arange(int(starts)))
+
+    return replicates
 
 
 def loss(problem: Problem, values) -> jnp.ndarray:

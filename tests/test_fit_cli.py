@@ -86,7 +86,7 @@ def files(tmp_path_factory):
 def test_fit_writes_result_loss_and_profile_plots(files, tmp_path):
     """A fit of φ to the run at 34° from 30° (at most 3 steps of the defaults, Gauss–Newton on
     secant gradients) writes result.json keyed by the name given, in degrees, with a finite std
-    and one loss per step, that moved φ towards 34°."""
+    that holds the scatter of jittered runs, one loss per step, that moved φ towards 34°."""
     out = tmp_path / "fit"
     args = ["--params", "friction_angle", "--steps", "3", "-q", "-o", str(out)]
     status = cli.main(["fit", str(files["scene"]), "--target", str(files["target"]), *args])
@@ -98,6 +98,7 @@ def test_fit_writes_result_loss_and_profile_plots(files, tmp_path):
     assert result["init"]["friction_angle"] == pytest.approx(30.0, abs=1e-4)
     assert 30.5 < result["params"]["friction_angle"] < 38.0
     assert np.isfinite(result["std"]["friction_angle"])
+    assert 0.0 < result["std_starts"]["friction_angle"] <= result["std"]["friction_angle"]
     assert (out / "loss.png").stat().st_size > 0 and (out / "profiles.png").stat().st_size > 0
 
 
@@ -142,6 +143,8 @@ BAD = [
       "friction_angle=20:30:2"], "not among --params"),
     (["fit", "{scene}", "--target", "{target}", "--params", "cohesion", "--start-grid",
       "cohesion=0:30:2"], "log scale"),
+    (["fit", "{scene}", "--target", "{target}", "--params", "cohesion", "--std-starts", "1"],
+     "0 or at least 2"),
     (["sweep", "{scene}", "--grid", "cohesion=0:500"], "NAME=LOW:HIGH:COUNT"),
     (["sweep", "{scene}", "--grid", "cohesion=500:0:3"], "HIGH > LOW"),
     (["sweep", "{scene}", "--grid", "porosity=0:1:3"], "unknown parameter"),

@@ -131,6 +131,29 @@ def test_calibrate_std_of_parameters_on_scales_a_billion_apart():
     assert fit.std["permeability"] == pytest.approx(sigma * 1e-10 / np.sqrt(n), rel=0.15)
 
 
+@pytest.mark.parametrize("misfit", [0.0, 0.05])
+def test_calibrate_std_adds_the_scatter_of_replicate_runs(misfit):
+    """r = (c − 90)/10 plus a misfit of σ_m on n points; K = 64 replicate runs scatter by σ = 0.05
+    per point. The scatter of their linear-model minima is σ·10/√n, and the std adds it to the
+    misfit's: √(σ_m² + σ²)·10/√n. With no misfit (a target the model meets exactly) the std is
+    the scatter's alone, not ~0."""
+    rng = np.random.default_rng(2)
+    n, k, sigma = 400, 64, 0.05
+    off = jnp.asarray(misfit * rng.standard_normal(n), jnp.float32)
+    scatter = jnp.asarray(sigma * rng.standard_normal((k, n)), jnp.float32)
+
+    def residual_fn(v):
+        return (v[0] - 90.0) / 10.0 + off
+
+    fit = calibrate(residual_fn, fp.lookup("cohesion"), {"cohesion": 60.0}, progress=False,
+                    optimizer=gauss_newton(), max_steps=30, patience=30,
+                    replicates=lambda v: residual_fn(v)[None, :] + scatter)  # fmt: skip
+    assert fit.values["cohesion"] == pytest.approx(90.0, abs=0.3)
+    assert fit.std_starts["cohesion"] == pytest.approx(sigma * 10.0 / np.sqrt(n), rel=0.2)
+    want = np.hypot(misfit, sigma) * 10.0 / np.sqrt(n)
+    assert fit.std["cohesion"] == pytest.approx(want, rel=0.2)
+
+
 def test_parse_range_and_grid():
     name, values = parse_range("cohesion=0:500:3")
     assert name == "cohesion" and list(values) == [0.0, 250.0, 500.0]
