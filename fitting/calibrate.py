@@ -294,13 +294,12 @@ def calibrate(
                       for i, p in enumerate(parameters)])  # fmt: skip
     # the covariance in u (well scaled: a permeability's dv/du is ~1e-9), carried to the values
     # by the linearisation v(u) (the delta method): std_v = |dv/du| std_u
-    std = gauss_newton_std(jac_u, r, n_independent) * np.abs(dv_du)
-    std_starts = None
+    reps, std_starts = None, None
     if replicates is not None:
         reps = np.asarray(jax.jit(replicates)(jnp.asarray(values, jnp.float32)))
-        std = gauss_newton_std(jac_u, r, n_independent, reps) * np.abs(dv_du)
         scatter = np.sqrt(np.maximum(np.diag(start_scatter(jac_u, reps)), 0.0)) * np.abs(dv_du)
         std_starts = dict(zip(names, scatter.tolist(), strict=True))
+    std = gauss_newton_std(jac_u, r, n_independent, reps) * np.abs(dv_du)
     return Calibration(
         values=dict(zip(names, values.tolist(), strict=True)),
         std=dict(zip(names, std.tolist(), strict=True)),
