@@ -72,10 +72,10 @@ def recover(case, spacing, ratio, optimizer, gradient, steps: int, folder, std_s
     params = fp.lookup(names)
     problem = make_problem(scene, params, from_run(target_dir, bins, width, densities_of(scene)))
     problem = checked(problem, [start[n] for n in names])
-    floor = start_replicates(problem, std_starts) if std_starts else None
+    replicates = start_replicates(problem, std_starts) if std_starts else None
     fit = calibrate(lambda v: residuals(problem, v), params, start, max_steps=steps,
                     optimizer=make_optimizer(optimizer, 0.1, steps, 1.0), gradient=gradient,
-                    n_independent=problem.n_independent, replicates=floor,
+                    n_independent=problem.n_independent, replicates=replicates,
                     progress=False)  # fmt: skip
     rows = []
     for n in names:

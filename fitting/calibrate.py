@@ -241,8 +241,8 @@ def calibrate(
     optax transformation of the unconstrained coordinates (default ``default_optimizer``); at
     most ``max_steps`` steps, stopping early (module docstring). ``replicates(values [P]) -> [K,
     N]``, run once at the result, adds the scatter of jittered starts to the std (module
-    docstring).
-    ``callback(step, values, loss)`` is called after each step. Returns a Calibration."""
+    docstring). ``callback(step, values, loss)`` is called after each step. Returns a
+    Calibration."""
     t0 = time.perf_counter()
     parameters = tuple(parameters)
     for p in parameters:
