@@ -1,12 +1,15 @@
 """A sweep of 16 parameter sets against 16 single runs: the same measures (allclose), and the
-throughput of each (runs per second, medians of ``--repeat`` timings after the jit warm-up).
+throughput of each (runs per second), after the jit warm-up.
 
 The scene is examples/sand_column_fit_2d.toml at ``--spacing`` for ``--duration`` seconds; the
 sets are a 4 × 4 grid of φ in [25°, 40°] and c in [0, 200] Pa. Two child processes, one after
 the other in this run: one on one jax device (as a plain ``python`` session starts), one with a
 device per CPU core (``XLA_FLAGS=--xla_force_host_platform_device_count``, as ``jaxsand sweep``
-starts). Each times the 16 single runs and the sweep with each device's share vmapped and
-mapped (``fitting.sweep.batched``); the ratios are against the single runs on one device.
+starts). Each times, in ``--repeat`` rounds, the 16 single runs and the sweep with each
+device's share vmapped and mapped (``fitting.sweep.batched``), one after another within a round,
+so that a drift of the machine's speed reaches all three alike. It prints the medians of the
+times, and the medians over the rounds of each sweep's throughput over the single runs of its
+round (a single run takes the same time in either process).
 
     python benchmarks/sweep_throughput.py --spacing 0.01 --duration 0.2
 """
@@ -62,12 +65,17 @@ def child(spacing: float, duration: float, repeat: int) -> dict:
         else:
             for k in reference:
                 np.testing.assert_allclose(result[k], reference[k], rtol=1e-5, atol=1e-6)
-        times = []
-        for _ in range(repeat):
+    # rounds of one timing of each case, so that a drift of the machine's speed reaches all
+    # cases alike; the ratios are taken within each round
+    times = {name: [] for name in cases}
+    for _ in range(repeat):
+        for name, run in cases.items():
             t0 = time.perf_counter()
             run()
-            times.append(time.perf_counter() - t0)
-        out[name] = float(np.median(times))
+            times[name].append(time.perf_counter() - t0)
+    for name in cases:
+        out[name] = float(np.median(times[name]))
+        out[f"{name}_ratio"] = float(np.median(np.array(times["singles"]) / times[name]))
     return out
 
 
@@ -75,7 +83,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--spacing", type=float, default=0.01)
     ap.add_argument("--duration", type=float, default=0.2)
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -88,17 +96,16 @@ def main():
                "--duration", str(args.duration), "--repeat", str(args.repeat)]  # fmt: skip
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
         runs.append(json.loads(proc.stdout.strip().splitlines()[-1]))
-    base = runs[0]["singles"]
     print(f"{runs[0]['particles']} particles, {runs[0]['steps']} steps, 16 sets; the sweeps "
-          "equal the single runs (rtol 1e-5)")  # fmt: skip
+          f"equal the single runs (rtol 1e-5); medians of {args.repeat} rounds")  # fmt: skip
     print(
         "| devices | 16 single runs [s] | sweep, vmap [s] | sweep, map [s] | "
-        "vmap / singles on 1 device | map / singles on 1 device |"
+        "throughput, vmap / singles | map / singles |"
     )
     print("|---|---|---|---|---|---|")
     for r in runs:
         print(f"| {r['devices']} | {r['singles']:.2f} | {r['vmap']:.2f} | {r['map']:.2f} | "
-              f"{base / r['vmap']:.2f}× | {base / r['map']:.2f}× |")  # fmt: skip
+              f"{r['vmap_ratio']:.2f}× | {r['map_ratio']:.2f}× |")  # fmt: skip
 
 
 if __name__ == "__main__":

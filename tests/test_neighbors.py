@@ -92,3 +92,35 @@ def test_skin_triggers_rebuild_only_past_half_the_skin():
     assert not bool(neighbors.moved_past_skin(x_ref.at[0, 0].set(0.019), x_ref, alive, cfg))
     assert bool(neighbors.moved_past_skin(x_ref.at[1, 1].set(0.021), x_ref, alive, cfg))
     assert not bool(neighbors.moved_past_skin(x_ref.at[2, 1].set(0.5), x_ref, alive, cfg))
+
+
+def test_take_rows_is_the_gather_in_a_batch_and_under_both_modes_of_autodiff():
+    """take_rows under vmap (rows and indices batched, either alone, nested) equals a[idx];
+    its forward and reverse derivatives equal those of a[idx]."""
+    from jaxsand.core.sweep import take_rows
+
+    rng = np.random.default_rng(3)
+    a = jnp.asarray(rng.normal(size=(5, 9, 2)), jnp.float32)  # a batch of 5 [9, 2] arrays
+    idx = jnp.asarray(rng.integers(0, 9, size=(5, 7, 4)), jnp.int32)
+
+    def plain(x, i):
+        return x[i]
+
+    for axes in [(0, 0), (0, None), (None, 0)]:
+        xs = a if axes[0] == 0 else a[0]
+        ids = idx if axes[1] == 0 else idx[0]
+        want = jax.vmap(plain, axes)(xs, ids)
+        np.testing.assert_array_equal(jax.jit(jax.vmap(take_rows, axes))(xs, ids), want)
+    nested = jax.vmap(jax.vmap(take_rows))(a[None].repeat(3, 0), idx[None].repeat(3, 0))
+    np.testing.assert_array_equal(
+        nested, jax.vmap(jax.vmap(plain))(a[None].repeat(3, 0), idx[None].repeat(3, 0))
+    )
+    assert take_rows(idx[0], idx[1] % 7).dtype == jnp.int32
+
+    def loss(gather, x):
+        return jnp.sum(jnp.sin(jax.vmap(gather)(x, idx)) * jnp.arange(2.0))
+
+    for mode in (jax.grad, jax.jacfwd):
+        np.testing.assert_allclose(
+            mode(lambda x: loss(take_rows, x))(a), mode(lambda x: loss(plain, x))(a), rtol=1e-6
+        )

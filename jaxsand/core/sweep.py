@@ -1,9 +1,15 @@
-"""Batches of runs under jax.vmap: the name of their axis, and branch predicates shared over it.
+"""Batches of runs under jax.vmap: the name of their axis, branch predicates shared over it, and
+the neighbor gather that stays a plain gather in a batch.
 
 Under ``jax.vmap`` a ``lax.cond`` on a batched predicate becomes a select that runs both
 branches for every member. The stages that skip work with a cond (a neighbor rebuild, a material
 that is absent) share their predicate over the batch with ``shared_over_sweep``, so that a vmapped
 batch of runs (``fitting.sweep``, the secant gradients of ``fitting.calibrate``) still skips it.
+
+Under ``jax.vmap`` a gather ``a[idx]`` of batched rows by batched indices becomes a gather with
+batching dimensions, which XLA:CPU runs about three times slower than the same rows read as one
+plain gather from the batch laid end to end (docs/fitting.md, the sweep's throughput);
+``take_rows`` is that gather.
 """
 
 from __future__ import annotations
@@ -25,6 +31,46 @@ def shared_over_sweep(flag: jnp.ndarray) -> jnp.ndarray:
         return jax.lax.pmax(flag.astype(jnp.int32), SWEEP_AXIS) > 0
     except NameError:  # no vmapped axis of that name is bound
         return flag
+
+
+@jax.custom_batching.custom_vmap
+def _gather(a: jnp.ndarray, idx: jnp.ndarray) -> jnp.ndarray:
+    return a[idx]
+
+
+@_gather.def_vmap
+def _gather_batched(axis_size: int, in_batched, a, idx):
+    """The batch of gathers a[b][idx[b]] as one: the rows of a [B, N, ...] end to end, read at
+    idx + b N."""
+    a_batched, idx_batched = in_batched
+    if not a_batched:
+        return a[idx], True
+    if not idx_batched:
+        return jnp.take(a, idx, axis=1), True
+    n = a.shape[1]
+    offset = (jnp.arange(axis_size, dtype=idx.dtype) * n).reshape((-1,) + (1,) * (idx.ndim - 1))
+    return a.reshape((axis_size * n,) + a.shape[2:])[idx + offset], True
+
+
+@jax.custom_jvp
+def _gather_differentiable(a: jnp.ndarray, idx: jnp.ndarray) -> jnp.ndarray:
+    return _gather(a, idx)
+
+
+@_gather_differentiable.defjvp
+def _gather_jvp(primals, tangents):
+    # the tangent is a plain gather, which reverse mode transposes into a scatter-add
+    a, idx = primals
+    return _gather(a, idx), tangents[0][idx]
+
+
+def take_rows(a: jnp.ndarray, idx: jnp.ndarray) -> jnp.ndarray:
+    """a[idx]: rows of a [N, ...] at integer indices idx [...] -> [..., ...]. Under jax.vmap
+    with a and idx batched, one plain gather from the rows of the batch laid end to end instead
+    of XLA's batched gather; differentiable in a (forward and reverse mode), as a[idx] is."""
+    if jnp.issubdtype(a.dtype, jnp.inexact):
+        return _gather_differentiable(a, idx)
+    return _gather(a, idx)
 
 
 def if_present(present: jnp.ndarray, run: Callable, skip: Callable, cfg):

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 
 from ..backends import PassInputs, PassLists, Term, compiled, compiled_pass
 from ..core.formula import F, formula
+from ..core.sweep import take_rows
 from .kernels import factors, pair_distance, pair_kernel
 
 FAR = 1.0e6  # position of the padding row that empty list slots point to
@@ -58,18 +59,39 @@ def kernel_side(h: jnp.ndarray, cfg) -> KernelSide:
     return KernelSide(hp, *factors(hp, cfg.dim))
 
 
+class Rows:
+    """A padded per-particle array [C+1, ...] as the JAX loops hand it to a term: ``rows[j]`` is
+    ``take_rows`` (a plain gather in a vmapped batch of runs), and at the particles' own
+    indices ``own`` (arange(C) and arange(C)[:, None], passed as those very arrays) the first C
+    rows, sliced rather than gathered."""
+
+    __slots__ = ("a", "own")
+
+    def __init__(self, a: jnp.ndarray, own: tuple = ()):
+        self.a, self.own = a, own
+
+    def __getitem__(self, idx) -> jnp.ndarray:
+        for o in self.own:
+            if idx is o:
+                return self.a[: o.shape[0]].reshape(o.shape + self.a.shape[1:])
+        return take_rows(self.a, idx)
+
+
+def _rows(side, own: tuple = ()):
+    """The fields of side (a NamedTuple of padded [C+1, ...] arrays; floats are kept) as Rows."""
+    return type(side)(*[a if isinstance(a, float) else Rows(a, own) for a in side])
+
+
 def _at(side: KernelSide, idx) -> tuple:
-    if isinstance(side.h, float):
-        return tuple(side)
-    return tuple(a[idx] for a in side)
+    return tuple(a if isinstance(a, float) else a[idx] for a in side)
 
 
 def _kernel(r, ks: KernelSide, i, j, uniform: bool):
     return pair_kernel(r, *_at(ks, i), *_at(ks, j), uniform)
 
 
-def _pad_side(side):
-    return type(side)(*[pad(a, 0.0) for a in side])
+def _pad_side(side, own: tuple = ()):
+    return _rows(type(side)(*[pad(a, 0.0) for a in side]), own)
 
 
 def _assemble(out, x_ij, v_ij):
@@ -116,12 +138,13 @@ def neighbor_sum(term, x, v, h, nbr, side, coef, cfg, include_self: bool = False
     NamedTuple of scalars. Returns [C] or [C, d] as the term is a scalar or a vector term, and
     [C, width] for a tensor term of ``width`` components."""
     c = x.shape[0]
-    ks = kernel_side(h, cfg)
-    xp, vp, sp = pad(x, FAR), pad(v, 0.0), _pad_side(side)
     i = jnp.arange(c)
+    own = (i, i[:, None])  # the particles' own rows, read as slices
+    ks = _rows(kernel_side(h, cfg), own)
+    xp, vp, sp = Rows(pad(x, FAR), own), Rows(pad(v, 0.0), own), _pad_side(side, own)
 
     def contribution(j):
-        ii = i if j.ndim == 1 else i[:, None]
+        ii = own[0] if j.ndim == 1 else own[1]
         x_ij = xp[ii] - xp[j]
         v_ij = vp[ii] - vp[j]
         r2 = jnp.sum(x_ij * x_ij, axis=-1)
@@ -153,22 +176,23 @@ def image_sum(term, x, h, nbr, images, side, coef, cfg, vector: bool = False, wi
     term of ``width`` components [C, width]."""
     c = x.shape[0]
     up = cfg.dim - 1
-    ks = kernel_side(h, cfg)
-    xp, sp = pad(x, FAR), _pad_side(side)
+    ks = _rows(kernel_side(h, cfg))
+    xp, sp = Rows(pad(x, FAR)), _pad_side(side)
     rows = images.row
     flip = images.flip.astype(x.dtype)
-    nbr_r = pad(nbr, c)[rows]  # [M, K]; the padding row is empty
+    nbr_r = take_rows(pad(nbr, c), rows)  # [M, K]; the padding row is empty
     cols = jnp.concatenate([rows[:, None], nbr_r], axis=1)  # the particle itself first
 
     def contribution(j):
         ii = rows if j.ndim == 1 else rows[:, None]
         fl = flip if j.ndim == 1 else flip[:, None]
         wall = images.wall if j.ndim == 1 else images.wall[:, None]
-        image = reflect(xp[j], fl, wall)
+        x_j = xp[j]
+        image = reflect(x_j, fl, wall)
         x_ij = xp[ii] - image
         r2 = jnp.sum(x_ij * x_ij, axis=-1)
         w, f, hbar = _kernel(pair_distance(r2), ks, ii, j, cfg.uniform_support)
-        z_j, z_image = xp[j][..., up], image[..., up]
+        z_j, z_image = x_j[..., up], image[..., up]
         if width:
             fl = jnp.broadcast_to(fl, x_ij.shape)
             return tuple(term(ii, j, *components(x_ij), r2, w, f, hbar, z_j, z_image,
