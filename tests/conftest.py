@@ -2,11 +2,21 @@
 
 from __future__ import annotations
 
+import os
 import sys
+import tempfile
+from pathlib import Path
 
 import pytest
 
-import jaxsand  # noqa: F401  (first: it sets XLA's CPU options before jax starts)
+# XLA's persistent compilation cache, shared by the test workers and the processes they start
+# (notebook kernels, the CLI): a program that two of them compile is compiled once. Set before
+# jax starts; JAX_COMPILATION_CACHE_DIR given outside wins.
+os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR", str(Path(tempfile.gettempdir()) / f"jaxsand-xla-{os.getuid()}")
+)
+
+import jaxsand  # noqa: E402, F401  (first of the project: it sets XLA's CPU options before jax starts)
 
 if sys.version_info >= (3, 11):
     import tomllib
