@@ -678,7 +678,7 @@ def test_stage_conserves_momentum_hard_mode():
 
 def test_stage_gradient_matches_finite_differences():
     with jax.enable_x64(True):
-        cfg = STAGE_CFG.replace(sand={"smooth_yield": True})
+        cfg = STAGE_CFG.replace(backend="jax", sand={"smooth_yield": True})  # float64
         rng = np.random.default_rng(11)
 
         def vel(x):
