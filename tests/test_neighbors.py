@@ -95,9 +95,9 @@ def test_skin_triggers_rebuild_only_past_half_the_skin():
 
 
 def test_take_rows_is_the_gather_in_a_batch_and_under_both_modes_of_autodiff():
-    """take_rows under vmap (rows and indices batched, either alone, nested) equals a[idx];
-    its forward and reverse derivatives equal those of a[idx]."""
-    from jaxsand.core.sweep import take_rows
+    """take_rows in a vmapped batch of runs (the axis SWEEP_AXIS; rows and indices batched, either
+    alone, nested) equals a[idx]; its forward and reverse derivatives equal those of a[idx]."""
+    from jaxsand.core.sweep import SWEEP_AXIS, in_sweep, take_rows
 
     rng = np.random.default_rng(3)
     a = jnp.asarray(rng.normal(size=(5, 9, 2)), jnp.float32)  # a batch of 5 [9, 2] arrays
@@ -106,19 +106,25 @@ def test_take_rows_is_the_gather_in_a_batch_and_under_both_modes_of_autodiff():
     def plain(x, i):
         return x[i]
 
+    def swept(fn, axes=0):
+        return jax.vmap(fn, axes, axis_name=SWEEP_AXIS)
+
+    seen = []
+    jax.vmap(lambda x: seen.append(in_sweep()) or x, axis_name=SWEEP_AXIS)(a)
+    assert seen == [True] and not in_sweep()
     for axes in [(0, 0), (0, None), (None, 0)]:
         xs = a if axes[0] == 0 else a[0]
         ids = idx if axes[1] == 0 else idx[0]
         want = jax.vmap(plain, axes)(xs, ids)
-        np.testing.assert_array_equal(jax.jit(jax.vmap(take_rows, axes))(xs, ids), want)
-    nested = jax.vmap(jax.vmap(take_rows))(a[None].repeat(3, 0), idx[None].repeat(3, 0))
+        np.testing.assert_array_equal(jax.jit(swept(take_rows, axes))(xs, ids), want)
+    a3, idx3 = jnp.stack([a, a[::-1], a]), jnp.stack([idx, idx, idx[::-1]])
     np.testing.assert_array_equal(
-        nested, jax.vmap(jax.vmap(plain))(a[None].repeat(3, 0), idx[None].repeat(3, 0))
+        jax.vmap(swept(take_rows))(a3, idx3), jax.vmap(jax.vmap(plain))(a3, idx3)
     )
-    assert take_rows(idx[0], idx[1] % 7).dtype == jnp.int32
+    assert swept(take_rows)(idx, idx % 7).dtype == jnp.int32
 
     def loss(gather, x):
-        return jnp.sum(jnp.sin(jax.vmap(gather)(x, idx)) * jnp.arange(2.0))
+        return jnp.sum(jnp.sin(swept(gather)(x, idx)) * jnp.arange(2.0))
 
     for mode in (jax.grad, jax.jacfwd):
         np.testing.assert_allclose(

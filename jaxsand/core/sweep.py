@@ -64,10 +64,22 @@ def _gather_jvp(primals, tangents):
     return _gather(a, idx), tangents[0][idx]
 
 
+def in_sweep() -> bool:
+    """Whether this is traced inside a vmapped batch of runs (the axis SWEEP_AXIS is bound)."""
+    try:
+        jax.lax.axis_size(SWEEP_AXIS)
+    except NameError:
+        return False
+    return True
+
+
 def take_rows(a: jnp.ndarray, idx: jnp.ndarray) -> jnp.ndarray:
-    """a[idx]: rows of a [N, ...] at integer indices idx [...] -> [..., ...]. Under jax.vmap
-    with a and idx batched, one plain gather from the rows of the batch laid end to end instead
-    of XLA's batched gather; differentiable in a (forward and reverse mode), as a[idx] is."""
+    """a[idx]: rows of a [N, ...] at integer indices idx [...] -> [..., ...]. Inside a vmapped
+    batch of runs (``in_sweep``), one plain gather from the rows of the batch laid end to end
+    instead of XLA's batched gather, differentiable in a (forward and reverse mode) as a[idx]
+    is; outside one, a[idx] itself, so that a single run and its gradients are not changed."""
+    if not in_sweep():
+        return a[idx]
     if jnp.issubdtype(a.dtype, jnp.inexact):
         return _gather_differentiable(a, idx)
     return _gather(a, idx)

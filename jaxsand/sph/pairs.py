@@ -29,7 +29,7 @@ import jax.numpy as jnp
 
 from ..backends import PassInputs, PassLists, Term, compiled, compiled_pass
 from ..core.formula import F, formula
-from ..core.sweep import take_rows
+from ..core.sweep import in_sweep, take_rows
 from .kernels import factors, pair_distance, pair_kernel
 
 FAR = 1.0e6  # position of the padding row that empty list slots point to
@@ -61,9 +61,9 @@ def kernel_side(h: jnp.ndarray, cfg) -> KernelSide:
 
 class Rows:
     """A padded per-particle array [C+1, ...] as the JAX loops hand it to a term: ``rows[j]`` is
-    ``take_rows`` (a plain gather in a vmapped batch of runs), and at the particles' own
-    indices ``own`` (arange(C) and arange(C)[:, None], passed as those very arrays) the first C
-    rows, sliced rather than gathered."""
+    a[j]. Inside a vmapped batch of runs (``in_sweep``) it is ``take_rows`` (a plain gather over
+    the batch), and at the particles' own indices ``own`` (arange(C) and arange(C)[:, None],
+    passed as those very arrays) the first C rows, sliced rather than gathered."""
 
     __slots__ = ("a", "own")
 
@@ -71,6 +71,8 @@ class Rows:
         self.a, self.own = a, own
 
     def __getitem__(self, idx) -> jnp.ndarray:
+        if not in_sweep():
+            return self.a[idx]
         for o in self.own:
             if idx is o:
                 return self.a[: o.shape[0]].reshape(o.shape + self.a.shape[1:])
