@@ -1,13 +1,16 @@
-"""Cost of a reverse-mode gradient through a sand rollout: time against the forward run, and peak
-memory against the number of steps.
+"""Cost of the derivative of a loss through a sand rollout, by reverse mode and by forward mode:
+time against the forward run, and peak memory against the number of steps.
 
 A 2D bed-and-column scene of about ``--particles`` elastoplastic sand particles runs ``--steps``
 steps (``fitting.runs.frames``, the JAX backend end to end, a Frame every ``--save-every`` steps);
-the loss is the smooth runout of the last frame. The times come from one process that, after the
-warm-up of both, runs the forward and the gradient in turn ``--repeat`` times: their medians and
-the ratio of the medians, measured side by side (the forward's time moves by up to ±15 % between
-processes). The peak resident memory (ru_maxrss) of each comes from a fresh process of its own,
-which runs it once after its warm-up.
+the loss is the smooth runout of the last frame, differentiated in the cohesion c. "gradient" is
+reverse mode (``jax.grad``, through the rollout's checkpoints); "tangent" is forward mode
+(``jax.jvp`` with a unit tangent: the same derivative, the way ``calibrate``'s default
+``gradient="forward"`` computes its Jacobian, one tangent per parameter). The times come from one
+process that, after the warm-up of all three, runs the forward, the gradient and the tangent in
+turn ``--repeat`` times: their medians and the ratios of the medians, measured side by side (the
+forward's time moves by up to ±15 % between processes). The peak resident memory (ru_maxrss) of
+each comes from a fresh process of its own, which runs it once after its warm-up.
 
     python benchmarks/sand_gradient_cost.py --particles 5000 --steps 1000,2000,4000
 """
@@ -53,14 +56,22 @@ def runout_loss(particles: int, steps: int, save_every: int):
     return loss, int(np.sum(np.asarray(scene.state.kind) == SAND))
 
 
+MODES = ("forward", "gradient", "tangent")
+
+
 def measure(particles: int, steps: int, save_every: int, repeat: int, mode: str) -> dict:
     """mode "forward" or "gradient": that function's peak memory [MB] after its warm-up and one
     call; "times": the medians [s] of ``repeat`` calls of each, in turn after both warm-ups."""
     import jax
+    import jax.numpy as jnp
     import numpy as np
 
     loss, n = runout_loss(particles, steps, save_every)
-    fns = {"forward": jax.jit(loss), "gradient": jax.jit(jax.grad(loss))}
+    fns = {
+        "forward": jax.jit(loss),
+        "gradient": jax.jit(jax.grad(loss)),
+        "tangent": jax.jit(lambda c: jax.jvp(loss, (c,), (jnp.ones_like(c),))[1]),
+    }
     if mode != "times":
         jax.block_until_ready(fns[mode](100.0))
         jax.block_until_ready(fns[mode](100.0))
@@ -82,6 +93,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--particles", type=int, default=5000)
     ap.add_argument("--steps", default="1000,2000,4000")
+    ap.add_argument("--times", default=None, help="the step counts to time (default: --steps)")
     ap.add_argument("--save-every", type=int, default=100)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--one", nargs=2, metavar=("STEPS", "MODE"), help=argparse.SUPPRESS)
@@ -91,22 +103,25 @@ def main():
         print(json.dumps(measure(args.particles, steps, args.save_every, args.repeat, mode)))
         return
     rows = []
+    timed = {int(s) for s in (args.times or args.steps).split(",")}
     for steps in (int(s) for s in args.steps.split(",")):
-        for mode in ("times", "forward", "gradient"):
+        for mode in ("times", *MODES) if steps in timed else MODES:
             cmd = [sys.executable, __file__, "--particles", str(args.particles),
                    "--save-every", str(args.save_every), "--repeat", str(args.repeat),
                    "--one", str(steps), mode]  # fmt: skip
             out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
             rows.append(json.loads(out.strip().splitlines()[-1]))
             print(rows[-1], flush=True)
-    print("\n| steps | forward [s] | gradient [s] | ratio | forward MB | gradient MB |")
-    print("|---|---|---|---|---|---|")
+    print("\n| steps | forward [s] | reverse [s] | reverse / forward | tangent [s] | "
+          "tangent / forward | forward MB | reverse MB | tangent MB |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
     for steps in sorted({r["steps"] for r in rows}):
         of = {r["mode"]: r for r in rows if r["steps"] == steps}
-        t = of["times"]
+        t = of.get("times", {k: math.nan for k in MODES})
         print(f"| {steps} | {t['forward']:.2f} | {t['gradient']:.2f} | "
-              f"{t['gradient'] / t['forward']:.2f} | {of['forward']['mb']:.0f} | "
-              f"{of['gradient']['mb']:.0f} |")  # fmt: skip
+              f"{t['gradient'] / t['forward']:.2f} | {t['tangent']:.2f} | "
+              f"{t['tangent'] / t['forward']:.2f} | {of['forward']['mb']:.0f} | "
+              f"{of['gradient']['mb']:.0f} | {of['tangent']['mb']:.0f} |")  # fmt: skip
     print(f"({rows[0]['particles']} particles)")
 
 

@@ -3,7 +3,9 @@
 A derivative can match a 1e-8 finite difference and still be useless to an optimiser: through a
 long collapse the loss is rough on small scales, and the derivative is the slope of the roughness.
 What a descent needs is the slope over the steps it takes. ``gradient_check`` prints the
-reverse-mode derivative of a loss with respect to one scalar parameter beside the secant slopes
+derivative of a loss with respect to one scalar parameter (reverse mode, or forward mode as
+``calibrate``'s default ``gradient="forward"`` takes it: the same derivative, at about 2.7 forward
+runs instead of 4.2 through a long rollout, docs/benchmarks.md) beside the secant slopes
 (f(θ + δ) − f(θ − δ))/(2δ) over a few step sizes δ, so a user sees, for a scene, a loss and a
 parameter, whether the gradient is informative before fitting.
 """
@@ -18,19 +20,21 @@ import numpy as np
 
 
 class GradientCheck(NamedTuple):
-    """``gradient_check``'s outcome: value f(θ), gradient df/dθ by reverse mode, steps δ [S],
-    secants [S] (central), ratios gradient/secant [S]."""
+    """``gradient_check``'s outcome: value f(θ), gradient df/dθ, steps δ [S], secants [S]
+    (central), ratios gradient/secant [S], and mode, how the gradient was taken ("reverse" or
+    "forward")."""
 
     value: float
     gradient: float
     steps: np.ndarray
     secants: np.ndarray
     ratios: np.ndarray
+    mode: str = "reverse"
 
     def table(self, name: str = "θ") -> str:
         """The check as a text table."""
         lines = [
-            f"f({name}) = {self.value:.6g}, reverse-mode df/d{name} = {self.gradient:.6g}",
+            f"f({name}) = {self.value:.6g}, {self.mode}-mode df/d{name} = {self.gradient:.6g}",
             f"{'step':>12} {'secant':>14} {'gradient/secant':>16}",
         ]
         for d, s, r in zip(self.steps, self.secants, self.ratios, strict=True):
@@ -39,19 +43,31 @@ class GradientCheck(NamedTuple):
 
 
 def gradient_check(
-    loss: Callable, theta: float, steps: Sequence[float], name: str = "θ", show: bool = True
+    loss: Callable,
+    theta: float,
+    steps: Sequence[float],
+    name: str = "θ",
+    show: bool = True,
+    mode: str = "reverse",
 ) -> GradientCheck:
-    """Reverse-mode df/dθ of ``loss`` (a function of one scalar, e.g. a run's loss as a function
-    of ``sand.cohesion``) at ``theta`` beside the central secants over ``steps`` (in θ's units);
-    the secants' values run in one vmapped batch. Prints the table unless ``show`` is False."""
-    value, grad = jax.value_and_grad(loss)(theta)
+    """df/dθ of ``loss`` (a function of one scalar, e.g. a run's loss as a function of
+    ``sand.cohesion``) at ``theta``, by ``mode`` "reverse" (``jax.value_and_grad``) or "forward"
+    (``jax.jvp``), beside the central secants over ``steps`` (in θ's units); the secants' values
+    run in one vmapped batch. Prints the table unless ``show`` is False."""
+    if mode == "reverse":
+        value, grad = jax.value_and_grad(loss)(theta)
+    elif mode == "forward":
+        theta = np.float32(theta)
+        value, grad = jax.jvp(loss, (theta,), (np.ones_like(theta),))
+    else:
+        raise ValueError(f"mode must be 'reverse' or 'forward', got {mode!r}")
     d = np.asarray(steps, np.float64)
     points = np.concatenate([theta + d, theta - d]).astype(np.float32)
     values = np.asarray(jax.vmap(loss)(points), np.float64)
     secants = (values[: len(d)] - values[len(d) :]) / (2.0 * d)
     grad = float(grad)
     ratios = np.where(secants != 0.0, grad / np.where(secants != 0.0, secants, 1.0), np.inf)
-    check = GradientCheck(float(value), grad, d, secants, ratios)
+    check = GradientCheck(float(value), grad, d, secants, ratios, mode)
     if show:
         print(check.table(name))
     return check

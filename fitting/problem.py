@@ -13,7 +13,10 @@ particle of the start moves by 1e-3 spacing (docs/fitting.md). A Problem with ``
 runs each parameter set from K starts jittered by ``JITTER`` spacing (``fitting.runs.jittered``,
 the same K starts for every parameter set: common random numbers) and stacks their residuals, so
 its loss is the mean of the K starts' losses: the loss averaged over the starts, smoother at the
-cost of K runs per set.
+cost of K runs per set. With ``jitter`` = ``fitting.runs.PACKING`` (0.25 spacing) the K starts
+are disordered packings: a collapse from the square lattice fails along the lattice's rows, so
+its loss against a target dips and rises with φ in steps; over four packings the loss of the
+collapse of docs/validation/sand.md is monotone on each side of its minimum on a 1° grid of φ.
 """
 
 from __future__ import annotations
@@ -48,7 +51,8 @@ class Problem(NamedTuple):
     the ``n_steps`` to its last time with a Frame every ``save_every`` steps, the rollout frames
     ``picked`` [F] that the target times are, the materials' rest ``densities`` {name: kg/m³},
     the profiles' ``scale`` [m], and the number of ``starts`` each set runs from (1: the scene's
-    own; K > 1: K jittered starts, their residuals stacked [K·M·F·B])."""
+    own; K > 1: K jittered starts, their residuals stacked [K·M·F·B]), moved by up to ±``jitter``
+    initial spacings."""
 
     scene: Scene
     parameters: tuple[Parameter, ...]
@@ -59,6 +63,7 @@ class Problem(NamedTuple):
     densities: dict[str, float]
     scale: float
     starts: int = 1
+    jitter: float = JITTER
 
     @property
     def n_residuals(self) -> int:
@@ -103,12 +108,20 @@ def frame_numbers(scene: Scene, times) -> np.ndarray:
     return k
 
 
-def make_problem(scene: Scene, parameters, target: Target, starts: int = 1) -> Problem:
+def make_problem(
+    scene: Scene, parameters, target: Target, starts: int = 1, jitter: float = JITTER
+) -> Problem:
     """The Problem of fitting ``parameters`` of ``scene`` to ``target``, each set run from
-    ``starts`` starts (module docstring). A target with another material than the scene's or a
-    time that is not a frame time of the scene is a ValueError that says so."""
+    ``starts`` starts moved by up to ±``jitter`` spacings (module docstring; ``PACKING`` for
+    disordered packings). A target with another material than the scene's, a time that is not
+    a frame time of the scene, or a jitter outside (0, 0.5) spacing is a ValueError that says
+    so."""
     if int(starts) != starts or starts < 1:
         raise ValueError(f"starts must be a whole number of runs, at least 1; got {starts!r}")
+    if not 0.0 < jitter < 0.5:
+        raise ValueError(
+            f"jitter must lie in (0, 0.5) spacings, so that no two particles meet; got {jitter!r}"
+        )
     if scene.cfg.dim != 2:
         raise ValueError("a fit compares height profiles along the floor of a 2D scene (dim = 2)")
     check_scene(parameters, scene)
@@ -138,6 +151,7 @@ def make_problem(scene: Scene, parameters, target: Target, starts: int = 1) -> P
         densities=densities_of(scene),
         scale=scale,
         starts=int(starts),
+        jitter=float(jitter),
     )
 
 
@@ -165,10 +179,11 @@ def checked(problem: Problem, values, margin: float = 1.5) -> Problem:
 
 
 def jittered_starts(problem: Problem):
-    """The ``problem.starts`` jittered starts, stacked States [K, ...] (module docstring)."""
-    scene = problem.scene
+    """The ``problem.starts`` starts jittered by ``problem.jitter``, stacked States [K, ...]
+    (module docstring)."""
+    scene, amplitude = problem.scene, problem.jitter
     keys = jax.random.split(jax.random.PRNGKey(JITTER_SEED), problem.starts)
-    return jax.vmap(lambda k: jittered(scene.state, scene.cfg.spacing, JITTER, k))(keys)
+    return jax.vmap(lambda k: jittered(scene.state, scene.cfg.spacing, amplitude, k))(keys)
 
 
 def simulated_profiles(problem: Problem, params: Params, state=None) -> jnp.ndarray:

@@ -31,11 +31,29 @@ def frames(scene: Scene, params: Params, n_steps: int, save_every: int, state: S
     return out
 
 
+PACKING = 0.25  # the offsets of a disordered packing, in initial spacings
+
+
 def jittered(state: State, spacing: float, amplitude: float, key) -> State:
     """``state`` with every alive particle moved by a uniform random offset in
-    [−amplitude, amplitude]·spacing on each axis (the starts of a robustness check)."""
+    [−amplitude, amplitude]·spacing on each axis: with an amplitude of 1e-3 the starts of a
+    robustness check, with ``PACKING`` a disordered packing (``packings``)."""
     dx = jax.random.uniform(key, state.x.shape, state.x.dtype, -amplitude, amplitude) * spacing
     return state._replace(x=jnp.where(state.alive[:, None], state.x + dx, state.x))
+
+
+def packings(state: State, spacing: float, count: int, seed: int = 0) -> list[State]:
+    """``count`` disordered packings of ``state``'s lattice: every alive particle moved by up to
+    ``PACKING`` = ±0.25 spacing on each axis (``jittered``; keys split from ``seed``), so no two
+    particles come closer than half a spacing and a lattice's particles stay half a spacing
+    from the walls they were a spacing from.
+
+    A collapse from the square lattice fails along the lattice's own rows where the slip planes
+    come near them, so its deposit changes with φ in steps, at angles that move with the
+    resolution; the mean of the profiles from a few such packings changes smoothly (the
+    robustness study, docs/validation/sand.md)."""
+    keys = jax.random.split(jax.random.PRNGKey(seed), count)
+    return [jittered(state, spacing, PACKING, k) for k in keys]
 
 
 def parameter_loss(

@@ -218,6 +218,21 @@ def test_sweep_sharded_over_four_host_devices_equals_unsharded():
     assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-3000:]
 
 
+def test_gradient_check_by_forward_and_reverse_mode():
+    """``gradient_check`` takes df/dθ by reverse or forward mode, the same number, and says
+    which in its table; the central secants of θ³ over δ are 3θ² + δ²; another mode is an
+    error."""
+    from fitting.gradient_check import gradient_check
+
+    back = gradient_check(lambda t: t**3, 2.0, [0.1, 0.5], show=False)
+    ahead = gradient_check(lambda t: t**3, 2.0, [0.1, 0.5], show=False, mode="forward")
+    assert ahead.gradient == pytest.approx(12.0) == back.gradient
+    np.testing.assert_allclose(ahead.secants, [12.01, 12.25], rtol=1e-5)
+    assert "forward-mode" in ahead.table() and "reverse-mode" in back.table()
+    with pytest.raises(ValueError, match="mode"):
+        gradient_check(lambda t: t**3, 2.0, [0.1], show=False, mode="secant")
+
+
 def test_secant_half_steps_are_the_gradient_checks_steps_in_scene_units():
     """±1° of φ; ±10 % of c, at least ±20 Pa but at most 80 % of c; ±10 % of κ."""
     phi, c, k = (fp.PARAMETERS[n] for n in ("friction_angle", "cohesion", "permeability"))
@@ -376,7 +391,9 @@ def test_wetting_depth_and_absorbed_fraction_of_a_known_state():
 def test_a_problem_from_jittered_starts_stacks_their_residuals(wet_run):
     """With starts = 2 the residuals are those of the two jittered starts (the same at every
     call: common random numbers) one after the other, the second's those of a one-start problem
-    from it, so the loss is the mean of the two starts' losses; starts = 0 is a clear error."""
+    from it, so the loss is the mean of the two starts' losses; starts = 0 is a clear error. With
+    jitter = PACKING the starts are ``fitting.runs.packings``; a jitter of 0 or half a spacing
+    is a clear error."""
     from fitting.problem import (
         densities_of,
         jittered_starts,
@@ -384,6 +401,7 @@ def test_a_problem_from_jittered_starts_stacks_their_residuals(wet_run):
         profile_grid,
         residuals,
     )
+    from fitting.runs import PACKING, packings
     from fitting.targets import from_run
 
     out, scene = wet_run
@@ -407,3 +425,14 @@ def test_a_problem_from_jittered_starts_stacks_their_residuals(wet_run):
     assert apart > 5e-5
     with pytest.raises(ValueError, match="at least 1"):
         make_problem(scene, params, target, starts=0)
+
+    packed = make_problem(scene, params, target, starts=2, jitter=PACKING)
+    for k, state in enumerate(packings(scene.state, scene.cfg.spacing, 2, seed=1)):
+        moved = np.asarray(jittered_starts(packed).x[k]) - np.asarray(scene.state.x)
+        alive = np.asarray(scene.state.alive)
+        top = PACKING * scene.cfg.spacing
+        assert 0.5 * top < np.abs(moved[alive]).max() <= top * (1 + 1e-5)
+        np.testing.assert_array_equal(np.asarray(state.x), np.asarray(jittered_starts(packed).x[k]))
+    for bad in (0.0, 0.5):
+        with pytest.raises(ValueError, match="jitter"):
+            make_problem(scene, params, target, starts=2, jitter=bad)

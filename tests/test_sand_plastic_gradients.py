@@ -40,7 +40,8 @@ def profiles(frame_stack, bins):
 def test_cohesion_gradient_follows_the_secant_over_a_whole_collapse():
     """Over a whole small cohesive collapse (0.4 s, to rest), the reverse-mode d(loss)/dc of a
     profile loss at every frame is within 35 % of the secant over ±20 Pa and has its sign
-    (``fitting.gradient_check``); the secants over ±10 and ±20 Pa agree in sign."""
+    (``fitting.gradient_check``); the secants over ±10 and ±20 Pa agree in sign; forward mode
+    (``jax.jvp``) gives the same derivative."""
     scene = small_collapse(100.0)
     bins = jnp.arange(0.0, 0.24, DX) + 0.5 * DX
     n = round(0.4 / scene.cfg.dt / 10) * 10
@@ -56,6 +57,10 @@ def test_cohesion_gradient_follows_the_secant_over_a_whole_collapse():
     check = gradient_check(jax.jit(loss), 100.0, [10.0, 20.0], name="c", show=False)
     assert np.all(check.secants > 0), check.table("c")
     assert 0.65 <= check.ratios[-1] <= 1.35, check.table("c")
+    # forward mode (calibrate's default) is the same derivative through the nested checkpoints
+    value, tangent = jax.jit(lambda c: jax.jvp(loss, (c,), (jnp.ones_like(c),)))(100.0)
+    np.testing.assert_allclose(float(tangent), check.gradient, rtol=1e-3)
+    np.testing.assert_allclose(float(value), check.value, rtol=1e-6)
 
 
 def test_step_compiles_once_for_new_params_and_vmaps():

@@ -30,7 +30,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from fitting.observables import mean_distance, runout  # noqa: E402
 from fitting.profiles import height_profile  # noqa: E402
-from fitting.runs import jittered  # noqa: E402
+from fitting.runs import PACKING, jittered  # noqa: E402
 from jaxsand import load_scene  # noqa: E402
 from jaxsand import rollout as ro  # noqa: E402
 from jaxsand.core.errors import check  # noqa: E402
@@ -40,7 +40,10 @@ HERE = Path(__file__).parent
 L0, H0 = 0.2, 0.1
 
 
-def deposit(phi: float, across: int = 20, backend: str = "jax", jitter_key=None):
+def deposit(phi: float, across: int = 20, backend: str = "jax", jitter_key=None, packing=None):
+    """(final state, spacing, the profiles [F, B] at every 0.1 s) of the collapse at ``phi``
+    [°], from the lattice, or from the disordered packing ``packing`` (a random key,
+    ``fitting.runs.PACKING``), either moved by 1e-3 spacing with ``jitter_key``."""
     dx = L0 / across
     scene = load_scene(
         {
@@ -52,6 +55,8 @@ def deposit(phi: float, across: int = 20, backend: str = "jax", jitter_key=None)
         }
     )
     state = scene.state
+    if packing is not None:
+        state = jittered(state, dx, PACKING, packing)
     if jitter_key is not None:
         state = jittered(state, dx, 1e-3, jitter_key)
     s, nbrs, diag = ro.initialize_jit(state, scene.params, scene.cfg)
