@@ -9,7 +9,9 @@ material (and of the water porous sand holds) at every target time (a ``jaxsand 
 folder or a CSV of measured profiles, ``fitting.targets``) and writes FIT/result.json
 ``{"params", "std", "std_starts", "loss", ...}`` in the scene file's units, FIT/loss.png and
 FIT/profiles.png; the std counts the misfit and the scatter of runs at the result from
-``--std-starts`` jittered starts (``fitting.calibrate``). ``sweep`` runs the scene once per set of
+``--std-starts`` jittered starts (``fitting.calibrate``); with ``--packings K`` every parameter
+set runs from K disordered packings and the fit takes the mean of their losses
+(``fitting.problem``). ``sweep`` runs the scene once per set of
 its grid (``fitting.sweep``), writes SWEEP/sweep.csv (one row per set: the parameters, the runout,
 the centroid and the final height of the sand, or of the water in a scene without sand) and
 SWEEP/heatmap.png. Bad input exits with status 1 and a one-line message.
@@ -45,7 +47,7 @@ from .problem import (
     start_replicates,
 )
 from .profiles import centroid, smooth_runout
-from .runs import frames
+from .runs import PACKING, frames
 from .sweep import grid, parse_range, sweep
 from .targets import from_csv, from_run
 
@@ -92,10 +94,19 @@ def _add_commands(sub) -> None:
     fit.add_argument(
         "--std-starts",
         type=int,
-        default=8,
+        default=None,
         metavar="K",
         help="runs at the result from K starts jittered by 1e-3 spacing, whose scatter the std "
-        "adds to the misfit's (8; 0: the misfit's alone)",
+        "adds to the misfit's (8, or 0 with --packings; 0: the misfit's alone)",
+    )
+    fit.add_argument(
+        "--packings",
+        type=int,
+        default=0,
+        metavar="K",
+        help="run every parameter set from K disordered packings of the scene's particles "
+        "(each moved by up to 0.25 spacing) and fit the mean of their losses, which has none "
+        "of the square lattice's steps along φ, at K times the runs (0: the scene's lattice)",
     )
     fit.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     sw = sub.add_parser("sweep", help="run a scene over a grid of parameter values")
@@ -160,20 +171,40 @@ def _target(path: str, scene):
     raise ValueError(f"target {path!r} is neither a run's output folder nor a CSV file")
 
 
+def _std_starts(std_starts: int | None, packings: int) -> int:
+    """The jittered starts of the std (``--std-starts``): 8 by default, 0 with ``--packings``;
+    a ValueError for a count of 1 or below 0, or for both given."""
+    if packings == 1 or packings < 0:
+        raise ValueError(f"--packings must be 0 or at least 2, got {packings}")
+    if std_starts is None:
+        return 0 if packings else 8
+    if std_starts == 1 or std_starts < 0:
+        raise ValueError(f"--std-starts must be 0 or at least 2, got {std_starts}")
+    if std_starts and packings:
+        raise ValueError(
+            "--std-starts jitters the one start of the scene; with --packings the fit runs "
+            "from several starts already (leave --std-starts out, or set it to 0)"
+        )
+    return std_starts
+
+
 def fit(args: argparse.Namespace) -> int:
     """``jaxsand fit``; returns the exit status."""
     try:
-        if args.std_starts == 1 or args.std_starts < 0:
-            raise ValueError(f"--std-starts must be 0 or at least 2, got {args.std_starts}")
+        std_starts = _std_starts(args.std_starts, args.packings)
         scene = load_scene(args.scene)
         parameters = fp.lookup(args.params)
         init = _starts(parameters, scene, args.init)
-        problem = make_problem(scene, parameters, _target(args.target, scene))
+        target = _target(args.target, scene)
+        if args.packings:
+            problem = make_problem(scene, parameters, target, args.packings, PACKING)
+        else:
+            problem = make_problem(scene, parameters, target)
         for p in parameters:
             p.transform.check(p.name, init[p.name])
         starts = _start_grid(parameters, init, args.start_grid) if args.start_grid else None
         problem = checked(problem, [init[p.name] for p in parameters])
-        replicates = start_replicates(problem, args.std_starts) if args.std_starts else None
+        replicates = start_replicates(problem, std_starts) if std_starts else None
         if starts is not None:
             init = _best_start(problem, starts, quiet=args.quiet)
     except (SceneError, ValueError, SimulationError) as e:
@@ -208,8 +239,10 @@ def fit(args: argparse.Namespace) -> int:
         "wall_s": result.wall_s,
     }
     (out / "result.json").write_text(json.dumps(summary, indent=2) + "\n")
-    shape = problem.target.profiles.shape
-    fitted = problem.target.profiles + problem.scale * result.residuals.reshape(shape)
+    shape = problem.target.profiles.shape  # the mean over the starts of their residuals
+    fitted = problem.target.profiles + problem.scale * result.residuals.reshape(
+        (problem.starts, *shape)
+    ).mean(axis=0)
     plot_loss(result, out / "loss.png")
     plot_profiles(problem.target, fitted, out / "profiles.png", result.values)
     shown = ", ".join(

@@ -102,6 +102,19 @@ def test_fit_writes_result_loss_and_profile_plots(files, tmp_path):
     assert (out / "loss.png").stat().st_size > 0 and (out / "profiles.png").stat().st_size > 0
 
 
+def test_fit_from_disordered_packings(files, tmp_path):
+    """With --packings 2 every set runs from two packings: the fit of φ to the run at 34° from
+    30° (2 steps) moves towards 34°, and its profiles plot the mean of the two packings."""
+    out = tmp_path / "fit"
+    args = ["--params", "friction_angle", "--steps", "2", "--packings", "2", "-q", "-o", str(out)]
+    status = cli.main(["fit", str(files["scene"]), "--target", str(files["target"]), *args])
+    assert status == 0
+    result = json.loads((out / "result.json").read_text())
+    assert 30.5 < result["params"]["friction_angle"] < 38.0
+    assert np.isfinite(result["std"]["friction_angle"])
+    assert (out / "profiles.png").stat().st_size > 0
+
+
 def test_sweep_writes_one_row_per_set_and_a_heatmap(files, tmp_path):
     """A 2 × 2 sweep over (φ, c) writes four rows whose runout falls as φ rises."""
     out = tmp_path / "sweep"
@@ -145,6 +158,10 @@ BAD = [
       "cohesion=0:30:2"], "log scale"),
     (["fit", "{scene}", "--target", "{target}", "--params", "cohesion", "--std-starts", "1"],
      "0 or at least 2"),
+    (["fit", "{scene}", "--target", "{target}", "--params", "cohesion", "--packings", "1"],
+     "--packings must be 0 or at least 2"),
+    (["fit", "{scene}", "--target", "{target}", "--params", "cohesion", "--packings", "2",
+      "--std-starts", "4"], "leave --std-starts out"),
     (["sweep", "{scene}", "--grid", "cohesion=0:500"], "NAME=LOW:HIGH:COUNT"),
     (["sweep", "{scene}", "--grid", "cohesion=500:0:3"], "HIGH > LOW"),
     (["sweep", "{scene}", "--grid", "porosity=0:1:3"], "unknown parameter"),
