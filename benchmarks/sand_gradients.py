@@ -22,6 +22,10 @@ At each point (φ, c), for φ and, where c > 0, for c (fitted on a log scale, so
              1e-3 spacing
              (``fitting.runs.jittered``).
 
+With ``--packings K`` all three are of the loss of K disordered packings (``fitting.runs.packings``,
+``make_problem(..., starts=K, jitter=PACKING)``), and each of the reference's starts is those K
+packings moved by 1e-3 spacing.
+
 It prints a row per point and parameter with the reference's standard error (the starts' standard
 deviation over √starts, as a share of their mean), the ratios to the reference, and the horizon: the
 last frame time up to which the plain derivative of the loss up to that time stays within 25 %
@@ -31,6 +35,7 @@ two cores). Usage:
 
     python benchmarks/sand_gradients.py --points 25:0,30:100 --spacing 0.01    # a quick look
     python benchmarks/sand_gradients.py                                        # the 10 points
+    python benchmarks/sand_gradients.py --points 35:0 --packings 4             # four packings
 """
 
 from __future__ import annotations
@@ -48,7 +53,7 @@ import numpy as np
 from fitting import parameters as fp
 from fitting.calibrate import loss_and_gradient
 from fitting.problem import checked, densities_of, make_problem, profile_grid, residuals
-from fitting.runs import jittered
+from fitting.runs import PACKING, jittered
 from fitting.sweep import over_devices
 from fitting.targets import from_run
 from jaxsand import driver, load_scene
@@ -78,6 +83,7 @@ def point(problem, fit_problem, starts, at: np.ndarray):
     values ``at`` [P]; ``starts`` the reference's stacked jittered States [S, ...]."""
     params, names = problem.parameters, [p.name for p in problem.parameters]
     m, f, b = problem.target.profiles.shape
+    m = m * problem.starts  # the residuals of the problem's starts, stacked
     values = jnp.asarray(at, jnp.float32)
     # the fit's gradient (from the fit's starts)
     u = jnp.stack([p.transform.inverse(v) for p, v in zip(params, values, strict=True)])
@@ -133,9 +139,14 @@ def main():
     ap.add_argument("--duration", type=float, default=0.6)
     ap.add_argument("--starts", type=int, default=4, help="the reference's jittered starts")
     ap.add_argument("--fit-starts", type=int, default=1, help="the fit's loss's starts")
+    ap.add_argument("--packings", type=int, default=0,
+                    help="the loss of K disordered packings (fitting.runs.packings) for all three "
+                    "figures, each reference start the packings moved by 1e-3 spacing")  # fmt: skip
     args = ap.parse_args()
     if args.starts < 1 or args.fit_starts < 1:
         ap.error("--starts and --fit-starts count runs: at least 1")
+    if args.packings and args.fit_starts > 1:
+        ap.error("--packings sets the loss's starts; leave --fit-starts out")
     folder = Path(tempfile.mkdtemp())
     phi_t, c_t = (float(v) for v in args.target.split(":"))
     truth = load_scene(column(args.spacing, args.aspect, args.duration, phi_t, c_t))
@@ -143,7 +154,8 @@ def main():
     n_sand = int(np.sum(np.asarray(truth.state.kind) == SAND))
     print(f"{n_sand} particles, {truth.n_frames * truth.steps_per_frame} steps of "
           f"{truth.cfg.dt:.3g} s, target (φ, c) = ({phi_t:g}°, {c_t:g} Pa), the fit's secant "
-          f"from {args.fit_starts} start(s), {jax.device_count()} device(s)")  # fmt: skip
+          f"from {args.fit_starts} start(s), {args.packings or 'no'} packings, "
+          f"{jax.device_count()} device(s)")  # fmt: skip
     print("| φ [°] | c [Pa] | parameter | fit | plain | reference | the starts' secants "
           "| reference's standard error | fit / reference | plain / reference | horizon [s] "
           "| plain / reference at 0.1, 0.2, … s |")  # fmt: skip
@@ -157,10 +169,12 @@ def main():
         at = np.array([phi, c][: len(names)])
         target = from_run(folder / "target", bins, width, densities_of(scene))
         problem = checked(make_problem(scene, fp.lookup(names), target), at)
+        if args.packings:
+            problem = problem._replace(starts=args.packings, jitter=PACKING)
         keys = jax.random.split(jax.random.PRNGKey(0), args.starts)
         states = [jittered(problem.scene.state, args.spacing, 1e-3, k) for k in keys]
         starts = jax.tree.map(lambda *a: jnp.stack(a), *states)
-        fit_problem = problem._replace(starts=args.fit_starts)
+        fit_problem = problem if args.packings else problem._replace(starts=args.fit_starts)
         rows = point(problem, fit_problem, starts, at)
         for name, fit, plain, ref, lo, hi, se, fr, pr, hz, ratio_t in rows:
             unit = "/°" if name == "friction_angle" else "/Pa"
