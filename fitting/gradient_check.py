@@ -16,6 +16,7 @@ from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -57,8 +58,8 @@ def gradient_check(
     if mode == "reverse":
         value, grad = jax.value_and_grad(loss)(theta)
     elif mode == "forward":
-        theta = np.float32(theta)
-        value, grad = jax.jvp(loss, (theta,), (np.ones_like(theta),))
+        at = jnp.asarray(theta)  # the default float dtype, as jax.grad would trace θ
+        value, grad = jax.jvp(loss, (at,), (jnp.ones_like(at),))
     else:
         raise ValueError(f"mode must be 'reverse' or 'forward', got {mode!r}")
     d = np.asarray(steps, np.float64)
