@@ -234,6 +234,7 @@ def calibrate(
     replicates: Callable | None = None,
     progress: bool = True,
     callback: Callable | None = None,
+    diagnose: Callable | None = None,
 ) -> Calibration:
     """Fit ``parameters`` so that ``residual_fn(values [P]) -> r [N]`` is small in mean square.
 
@@ -241,7 +242,9 @@ def calibrate(
     optax transformation of the unconstrained coordinates (default ``default_optimizer``); at
     most ``max_steps`` steps, stopping early (module docstring). ``replicates(values [P]) -> [K,
     N]``, run once at the result, adds the scatter of jittered starts to the std (module
-    docstring). ``callback(step, values, loss)`` is called after each step. Returns a
+    docstring). ``callback(step, values, loss)`` is called after each step; ``diagnose(values)``
+    at a step whose loss or gradient is not finite, before it is skipped: it may raise, as
+    ``fitting.problem.check_run`` does when the run there raised a diagnostics flag. Returns a
     Calibration."""
     t0 = time.perf_counter()
     parameters = tuple(parameters)
@@ -271,6 +274,8 @@ def calibrate(
         losses.append(loss)
         path.append(dict(zip(names, np.asarray(values, np.float64).tolist(), strict=True)))
         finite = math.isfinite(loss) and bool(finite)
+        if not finite and diagnose is not None:
+            diagnose(path[-1])
         skipped += not finite
         if finite and loss < best * (1.0 - rtol):
             best, best_u, best_at, since = loss, u, (jac, r), 0

@@ -38,6 +38,7 @@ from . import parameters as fp
 from .calibrate import GRADIENTS, OPTIMIZERS, calibrate, make_optimizer
 from .plots import plot_loss, plot_profiles, plot_sweep
 from .problem import (
+    check_run,
     checked,
     densities_of,
     loss,
@@ -47,7 +48,7 @@ from .problem import (
     start_replicates,
 )
 from .profiles import centroid, smooth_runout
-from .runs import PACKING, frames
+from .runs import PACKING, check_frames, frames
 from .sweep import grid, parse_range, sweep
 from .targets import from_csv, from_run
 
@@ -211,17 +212,21 @@ def fit(args: argparse.Namespace) -> int:
         return _fail(str(e))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    result = calibrate(
-        lambda v: residuals(problem, v),
-        parameters,
-        init,
-        optimizer=make_optimizer(args.optimizer, args.lr, args.steps, 1.0),
-        max_steps=args.steps,
-        gradient=args.gradient,
-        n_independent=problem.n_independent,
-        replicates=replicates,
-        progress=not args.quiet,
-    )
+    try:
+        result = calibrate(
+            lambda v: residuals(problem, v),
+            parameters,
+            init,
+            optimizer=make_optimizer(args.optimizer, args.lr, args.steps, 1.0),
+            max_steps=args.steps,
+            gradient=args.gradient,
+            n_independent=problem.n_independent,
+            replicates=replicates,
+            progress=not args.quiet,
+            diagnose=lambda values: check_run(problem, [values[p.name] for p in parameters]),
+        )
+    except SimulationError as e:
+        return _fail(str(e))
     summary = {
         "params": result.values,
         "std": result.std,
@@ -309,6 +314,18 @@ def sweep_command(args: argparse.Namespace) -> int:
             w.writerow([f"{v:.6g}" for v in values[i]] + [f"{result[m][i]:.6g}" for m in measures])
     plot_sweep(axes, result["runout"], out / "heatmap.png", "runout [m]")
     print(f"wrote {out / 'sweep.csv'}, {out / 'heatmap.png'} ({len(values)} sets)")
+    failed = np.flatnonzero(~np.isfinite(np.asarray(result["runout"])))
+    if failed.size:
+        first = values[failed[0]]
+        shown = ", ".join(f"{n} = {v:.4g}" for n, v in zip(names, first, strict=True))
+        n = scene.n_frames * scene.steps_per_frame
+        try:
+            check_frames(scene, fp.apply(scene.params, parameters, first), n, n,
+                         where=f"the sweep's run at {shown}")  # fmt: skip
+        except SimulationError as e:
+            return _fail(f"{failed.size} of {len(values)} sets have NaN rows in sweep.csv: {e}")
+        return _fail(f"{failed.size} of {len(values)} sets have NaN rows in sweep.csv (the "
+                     f"first at {shown}), though the run there raises no flag")  # fmt: skip
     return 0
 
 

@@ -37,7 +37,7 @@ from jaxsand.physics.water import IMAGE_OVERFLOW
 from jaxsand.scene import Scene
 
 from .parameters import Parameter, apply, check_scene
-from .runs import frames, jittered
+from .runs import check_frames, frames, jittered
 from .sweep import over_devices
 from .targets import MATERIALS, Target, floor_bins, material_profile
 
@@ -176,6 +176,25 @@ def checked(problem: Problem, values, margin: float = 1.5) -> Problem:
         most = (2**cfg.dim - 1) * cfg.capacity  # rows that can never overflow
         cfg = cfg.replace(neighbors={"wall_capacity": min(math.ceil(rows * margin), most)})
     return problem._replace(scene=scene._replace(cfg=cfg))
+
+
+def check_run(problem: Problem, values) -> None:
+    """Raise ``SimulationError``, with what to change, if the problem's run at ``values`` [P]
+    (scene units) raises a diagnostics flag from any of its starts: the reason a fit's loss is
+    NaN there (``fitting.runs.check_frames``). What the CLI's fit calls at a step whose loss or
+    gradient is not finite."""
+    scene = problem.scene
+    params = apply(scene.params, problem.parameters, jnp.asarray(values, jnp.float32))
+    shown = ", ".join(f"{p.name} = {float(v):.4g} {p.unit}"
+                      for p, v in zip(problem.parameters, values, strict=True))  # fmt: skip
+    if problem.starts == 1:
+        starts = [scene.state]
+    else:
+        stacked = jittered_starts(problem)
+        starts = [jax.tree.map(lambda a, k=k: a[k], stacked) for k in range(problem.starts)]
+    for k, state in enumerate(starts):
+        where = f"the fit's run at {shown}" + (f", start {k}" if problem.starts > 1 else "")
+        check_frames(scene, params, problem.n_steps, problem.save_every, state, where)
 
 
 def jittered_starts(problem: Problem):

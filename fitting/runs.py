@@ -16,6 +16,8 @@ import jax.numpy as jnp
 
 from jaxsand import rollout as ro
 from jaxsand.backends import jax_only
+from jaxsand.core import errors
+from jaxsand.core.diagnostics import flags
 from jaxsand.core.params import Params, with_leaf
 from jaxsand.core.state import Frame, State
 from jaxsand.scene import Scene
@@ -23,12 +25,37 @@ from jaxsand.scene import Scene
 
 def frames(scene: Scene, params: Params, n_steps: int, save_every: int, state: State = None):
     """The Frames [F, C, ...] of ``n_steps`` steps of ``scene`` with ``params`` (one every
-    ``save_every`` steps; F = n_steps/save_every), from ``state`` (default: the scene's)."""
+    ``save_every`` steps; F = n_steps/save_every), from ``state`` (default: the scene's).
+
+    A run that raised a diagnostics flag (a neighbor list or the wall images out of room, a
+    non-finite state, ...: ``jaxsand.core.diagnostics.FLAGS``) returns NaN frames
+    (``poisoned``), so that no loss of it, nor any derivative, passes for a number;
+    ``check_frames`` says which flag and what to change."""
     cfg = jax_only(scene.cfg)
     start = scene.state if state is None else state
-    s, nbrs, _ = ro.initialize(start, params, cfg)
-    _, _, out, _ = ro.rollout(s, nbrs, params, cfg, n_steps, save_every)
-    return out
+    s, nbrs, first = ro.initialize(start, params, cfg)
+    _, _, out, diags = ro.rollout(s, nbrs, params, cfg, n_steps, save_every)
+    return poisoned(out, jnp.any(flags(first) != 0) | jnp.any(flags(diags) != 0))
+
+
+def check_frames(scene: Scene, params: Params, n_steps: int, save_every: int,
+                 state: State = None, where: str = "") -> None:  # fmt: skip
+    """Raise ``SimulationError`` with what to change (``jaxsand.core.errors.check``) if the run of
+    ``frames`` with these arguments raises a diagnostics flag: why its frames are NaN."""
+    cfg = jax_only(scene.cfg)
+    start = scene.state if state is None else state
+    s, nbrs, first = ro.initialize_jit(start, params, cfg)
+    *_, diags = ro.rollout_jit(s, nbrs, params, cfg, n_steps, save_every)
+    errors.check(first, cfg, where)
+    errors.check(diags, cfg, where)
+
+
+def poisoned(fr: Frame, raised: jnp.ndarray) -> Frame:
+    """``fr`` with every float field times NaN where ``raised`` (a bool scalar), and times 1,
+    exactly ``fr`` and its derivatives, where not."""
+    factor = jnp.where(raised, jnp.nan, 1.0)
+    return Frame(*[a * factor.astype(a.dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
+                   for a in fr])  # fmt: skip
 
 
 PACKING = 0.25  # the offsets of a disordered packing, in initial spacings

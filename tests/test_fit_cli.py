@@ -48,7 +48,7 @@ preview = false
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     """The tiny column's scene file (φ 30°, c 50 Pa), a run of it at φ 34° as a target folder,
-    a target CSV, a water scene and a 3D scene."""
+    a target CSV, a water scene, a 3D scene and the column with too little neighbor room."""
     root = tmp_path_factory.mktemp("fit")
     scene = root / "column.toml"
     scene.write_text(COLUMN.format(phi=30.0, c=50.0))
@@ -76,10 +76,12 @@ def files(tmp_path_factory):
         .replace("[0.2, 0.06]", "[0.2, 0.06, 0.06]")
         .replace("[0.05, 0.04]", "[0.05, 0.04, 0.04]")
     )
+    crowded = root / "crowded.toml"
+    crowded.write_text(COLUMN.format(phi=30.0, c=50.0) + "[neighbors]\ncapacity = 4\n")
     return {
-        "scene": scene, "target": root / "target", "csv": good, "water": water, "late": late,
-        "columns": columns, "wide": wide, "absorbed": held, "three": three,
-        "missing": root / "none.csv",
+        "scene": scene, "crowded": crowded, "target": root / "target", "csv": good,
+        "water": water, "late": late, "columns": columns, "wide": wide, "absorbed": held,
+        "three": three, "missing": root / "none.csv",
     }  # fmt: skip
 
 
@@ -113,6 +115,32 @@ def test_fit_from_disordered_packings(files, tmp_path):
     assert 30.5 < result["params"]["friction_angle"] < 38.0
     assert np.isfinite(result["std"]["friction_angle"])
     assert (out / "profiles.png").stat().st_size > 0
+
+
+def test_a_fit_run_that_raises_a_flag_is_nan_and_check_run_says_what_to_change(files):
+    """A fit's run whose neighbor lists overflow has NaN residuals (and derivatives:
+    test_fitting's poisoned frames), so the fit cannot take it for a number, and
+    ``check_run``, which the CLI's fit calls at such a step, raises the SimulationError that
+    says what to change; the problem as built runs clean."""
+    import jax
+    import jax.numpy as jnp
+
+    from fitting import parameters as fp
+    from fitting.problem import check_run, densities_of, make_problem, profile_grid, residuals
+    from fitting.targets import from_run
+    from jaxsand.core.errors import SimulationError
+
+    scene = load_scene(files["scene"])
+    bins, width = profile_grid(scene)
+    target = from_run(files["target"], bins, width, densities_of(scene))
+    problem = make_problem(scene, fp.lookup("friction_angle"), target)
+    check_run(problem, [30.0])
+    small = scene._replace(cfg=scene.cfg.replace(neighbors={"capacity": 4}))
+    tiny = problem._replace(scene=small)
+    v = jnp.asarray([30.0])
+    assert np.all(np.isnan(np.asarray(jax.jit(lambda a: residuals(tiny, a))(v))))
+    with pytest.raises(SimulationError, match=r"at friction_angle = 30 deg.*raise \[neighbors\]"):
+        check_run(tiny, [30.0])
 
 
 def test_sweep_writes_one_row_per_set_and_a_heatmap(files, tmp_path):
@@ -169,6 +197,9 @@ BAD = [
     (["sweep", "{scene}", "--grid", "permeability=1e-10:1e-9:2"], "acts only in porous sand"),
     (["sweep", "{scene}", "--grid", "cohesion=-5:5:3"], ">= 0"),
     (["sweep", "{scene}", "--grid", "cohesion=0:5:3", "--grid", "cohesion=0:9:2"], "two --grid"),
+    (["sweep", "{crowded}", "--grid", "cohesion=0:50:2"],
+     "2 of 2 sets have NaN rows in sweep.csv: simulation stopped (the sweep's run at "
+     "cohesion = 0)"),
 ]  # fmt: skip
 
 

@@ -102,6 +102,55 @@ def test_calibrate_skips_non_finite_steps():
     assert out.values["cohesion"] <= 150.0
 
 
+def test_calibrate_diagnoses_a_non_finite_step_before_skipping_it():
+    """``diagnose`` gets the values of every step whose loss is not finite, and what it raises
+    stops the fit."""
+    params = fp.lookup("cohesion")
+    seen = []
+
+    def residual_fn(v):
+        return jnp.where(v[0] > 150.0, jnp.nan, v - 200.0) / 100.0
+
+    sgd = optax.apply_if_finite(optax.sgd(2.0), 20)
+    out = calibrate(residual_fn, params, {"cohesion": 100.0}, max_steps=12, optimizer=sgd,
+                    progress=False, diagnose=seen.append)  # fmt: skip
+    assert len(seen) == out.skipped > 0 and all(v["cohesion"] > 150.0 for v in seen)
+
+    def stop(values):
+        raise RuntimeError(f"the run at {values['cohesion']:.0f} Pa raised a flag")
+
+    with pytest.raises(RuntimeError, match="raised a flag"):
+        calibrate(residual_fn, params, {"cohesion": 100.0}, max_steps=12, optimizer=sgd,
+                  progress=False, diagnose=stop)  # fmt: skip
+
+
+def test_poisoned_frames_are_nan_where_a_flag_was_raised_and_exact_where_not():
+    """``fitting.runs.poisoned``: a run that raised a flag has NaN float fields and NaN
+    derivatives (forward and reverse), its integer fields kept; one that did not is itself,
+    bit for bit, derivative included."""
+    from fitting.runs import poisoned
+    from jaxsand.core.state import Frame
+
+    def frame(a):
+        x = jnp.stack([a * jnp.arange(3.0), jnp.ones(3)], axis=1)
+        return Frame(x, 2.0 * x, jnp.arange(3), a * jnp.ones(3), jnp.zeros(3), jnp.zeros(3))
+
+    a = jnp.float32(0.7)
+    clean = poisoned(frame(a), jnp.bool_(False))
+    for got, want in zip(clean, frame(a), strict=True):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    bad = poisoned(frame(a), jnp.bool_(True))
+    assert all(np.all(np.isnan(np.asarray(f))) for f in (bad.x, bad.v, bad.mass))
+    np.testing.assert_array_equal(np.asarray(bad.kind), np.arange(3))
+    for raised, finite in ((False, True), (True, False)):
+        loss = lambda a, r=raised: jnp.sum(poisoned(frame(a), jnp.bool_(r)).x ** 2)  # noqa: E731
+        grad = float(jax.grad(loss)(a))
+        tangent = float(jax.jvp(loss, (a,), (jnp.float32(1.0),))[1])
+        assert np.isfinite(grad) == np.isfinite(tangent) == finite
+        if finite:
+            assert grad == pytest.approx(float(jax.grad(lambda a: jnp.sum(frame(a).x ** 2))(a)))
+
+
 def test_gauss_newton_std_of_a_linear_model():
     """For r = a·v − y with noise of variance σ² on n points, std(v) = σ / (|a| √n)."""
     rng = np.random.default_rng(0)
