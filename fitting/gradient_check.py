@@ -40,6 +40,10 @@ class GradientCheck(NamedTuple):
         ]
         for d, s, r in zip(self.steps, self.secants, self.ratios, strict=True):
             lines.append(f"{d:12.4g} {s:14.6g} {r:16.3f}")
+        if not np.all(np.isfinite([self.value, self.gradient, *self.secants])):
+            lines.append("NaN: a run of the loss raised a diagnostics flag (its frames are NaN); "
+                         "fitting.runs.check_frames with that run's arguments says what to "
+                         "change")  # fmt: skip
         return "\n".join(lines)
 
 

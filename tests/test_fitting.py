@@ -269,8 +269,8 @@ def test_sweep_sharded_over_four_host_devices_equals_unsharded():
 
 def test_gradient_check_by_forward_and_reverse_mode():
     """``gradient_check`` takes df/dθ by reverse or forward mode, the same number, and says
-    which in its table; the central secants of θ³ over δ are 3θ² + δ²; another mode is an
-    error."""
+    which in its table; the central secants of θ³ over δ are 3θ² + δ²; a NaN secant is said to
+    be a flagged run; another mode is an error."""
     from fitting.gradient_check import gradient_check
 
     back = gradient_check(lambda t: t**3, 2.0, [0.1, 0.5], show=False)
@@ -278,6 +278,9 @@ def test_gradient_check_by_forward_and_reverse_mode():
     assert ahead.gradient == pytest.approx(12.0) == back.gradient
     np.testing.assert_allclose(ahead.secants, [12.01, 12.25], rtol=1e-5)
     assert "forward-mode" in ahead.table() and "reverse-mode" in back.table()
+    assert "NaN" not in back.table()
+    flagged = gradient_check(lambda t: jnp.where(t > 2.2, jnp.nan, t**3), 2.0, [0.5], show=False)
+    assert "check_frames" in flagged.table()
     with pytest.raises(ValueError, match="mode"):
         gradient_check(lambda t: t**3, 2.0, [0.1], show=False, mode="secant")
 
