@@ -40,16 +40,19 @@ HERE = Path(__file__).parent
 L0, H0 = 0.2, 0.1
 
 
-def deposit(phi: float, across: int = 20, backend: str = "jax", jitter_key=None, packing=None):
+def deposit(phi: float, across: int = 20, backend: str = "jax", jitter_key=None, packing=None,
+            alpha=None):  # fmt: skip
     """(final state, spacing, the profiles [F, B] at every 0.1 s) of the collapse at ``phi``
     [°], from the lattice, or from the disordered packing ``packing`` (a random key,
-    ``fitting.runs.PACKING``), either moved by 1e-3 spacing with ``jitter_key``."""
+    ``fitting.runs.PACKING``), either moved by 1e-3 spacing with ``jitter_key``; with the
+    sand's artificial viscosity ``alpha`` (default: the scene default)."""
     dx = L0 / across
+    sand = {"friction_angle": phi} | ({} if alpha is None else {"artificial_viscosity": alpha})
     scene = load_scene(
         {
             "domain": {"dim": 2, "lower": [0, 0], "upper": [3 * L0, 1.25 * H0], "spacing": dx},
             "time": {"duration": 1.0, "frame_every": 0.1},
-            "sand": {"friction_angle": phi},
+            "sand": sand,
             "neighbors": {"backend": backend},
             "body": [{"material": "sand", "shape": "box", "lower": [0, 0], "upper": [L0, H0]}],
         }

@@ -1,0 +1,141 @@
+"""How the elastoplastic collapse converges with the resolution: mean x of the deposit of the
+a = 0.5 column of make_plastic_plots.py at φ = 30°, at 20, 30, 40 and 60 particles across, each
+over eight disordered packings (``fitting.runs.packings``: four from each of the seeds 0 and 1),
+with the sand's default artificial viscosity α = 0.1, and at 20 and 40 across with the other α of
+``ALPHAS``.
+
+Prints, for each resolution and α, the mean over the packings and its standard error, and its
+offset from the finest resolution at α = 0.1 in degrees of φ (mean x falls by
+``mean_x_per_degree`` m per degree around 30°, sand_packings_results.json). Every run's mean x
+is kept in sand_resolution_results.json as it is made, so a rerun makes only the runs that are
+missing. Draws docs/validation/sand_resolution.png. About an hour on two cores, most of it at 60
+across.
+Usage: python docs/validation/make_resolution_plot.py [--plot-only]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import matplotlib
+import numpy as np
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+from make_plastic_plots import deposit, sand_x  # noqa: E402
+
+from fitting.observables import mean_distance  # noqa: E402
+
+HERE = Path(__file__).parent
+RESULTS = HERE / "sand_resolution_results.json"
+ACROSS = (20, 30, 40, 60)
+ALPHA = 0.1  # the scene default
+ALPHAS = {20: (0.025, 0.05, 0.1, 0.2), 40: (0.05, 0.1, 0.2)}  # the viscosity series
+SEEDS = (0, 1)
+PACKINGS = 4  # packings per seed
+PHI = 30.0
+
+
+def slope() -> float:
+    """d(mean x)/dφ [m per degree] of the four packings at 20 across (make_packing_plots.py)."""
+    return json.loads((HERE / "sand_packings_results.json").read_text())["mean_x_per_degree"]
+
+
+def cases():
+    """(across, α) of every set of packings: each resolution at ALPHA, and the ALPHAS series."""
+    return [(n, ALPHA) for n in ACROSS] + [
+        (n, a) for n, alphas in ALPHAS.items() for a in alphas if a != ALPHA
+    ]
+
+
+def run_all(runs: list[dict]) -> list[dict]:
+    """``runs`` with every packing of every case made, each written to RESULTS as soon as it is
+    done."""
+    done = {(r["across"], r.get("alpha", ALPHA), r["seed"], r["packing"]) for r in runs}
+    for across, alpha in cases():
+        for seed in SEEDS:
+            keys = jax.random.split(jax.random.PRNGKey(seed), PACKINGS)
+            for n, key in enumerate(keys):
+                if (across, alpha, seed, n) in done:
+                    continue
+                t0 = time.perf_counter()
+                s, _, _ = deposit(PHI, across, packing=key, alpha=alpha)
+                runs.append({"across": across, "alpha": alpha, "seed": seed, "packing": n,
+                             "mean_x": float(mean_distance(sand_x(s))),
+                             "seconds": time.perf_counter() - t0})  # fmt: skip
+                print(json.dumps(runs[-1]), flush=True)
+                RESULTS.write_text(json.dumps({"runs": runs}, indent=1) + "\n")
+    return runs
+
+
+def summary(runs: list[dict], per_degree: float) -> list[dict]:
+    """[{across, alpha, mean_x, se, count, deg_from_finest}] over the packings of each case."""
+    out = []
+    for across, alpha in cases():
+        x = np.array([r["mean_x"] for r in runs
+                      if r["across"] == across and r.get("alpha", ALPHA) == alpha])  # fmt: skip
+        se = float(x.std(ddof=1) / np.sqrt(x.size))
+        out.append({"across": across, "alpha": alpha, "mean_x": float(x.mean()), "se": se,
+                    "count": int(x.size)})  # fmt: skip
+    finest = next(r["mean_x"] for r in out if r["across"] == ACROSS[-1] and r["alpha"] == ALPHA)
+    for r in out:
+        r["deg_from_finest"] = (r["mean_x"] - finest) / abs(per_degree)
+    return out
+
+
+def plot(runs: list[dict], table: list[dict], per_degree: float) -> None:
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10.0, 3.8))
+    half = 0.5e3 * abs(per_degree)
+    finest = next(1e3 * r["mean_x"] for r in table
+                  if r["across"] == ACROSS[-1] and r["alpha"] == ALPHA)  # fmt: skip
+    for a in (ax, bx):
+        a.axhspan(finest - half, finest + half, color="tan", alpha=0.4,
+                  label=f"{ACROSS[-1]} across, α = {ALPHA}: ± 0.5° of φ")  # fmt: skip
+        a.set_ylabel("mean x of the deposit [mm]")
+    for across in ACROSS:
+        x = [1e3 * r["mean_x"] for r in runs
+             if r["across"] == across and r.get("alpha", ALPHA) == ALPHA]  # fmt: skip
+        ax.plot([across] * len(x), x, "o", color="0.6", ms=3)
+    rows = [r for r in table if r["alpha"] == ALPHA]
+    ax.errorbar([r["across"] for r in rows], [1e3 * r["mean_x"] for r in rows],
+                yerr=[1e3 * r["se"] for r in rows], fmt="s-", color="k", capsize=3,
+                label="mean of 8 packings ± standard error")  # fmt: skip
+    ax.set_xlabel("particles across the column")
+    ax.set_title(f"a = 0.5, φ = {PHI:.0f}°, α = {ALPHA}: the packings' runs (grey)")
+    ax.legend(fontsize=8, loc="lower right")
+    for across, color in zip(ALPHAS, ("C0", "C3"), strict=False):
+        rows = sorted((r for r in table if r["across"] == across), key=lambda r: r["alpha"])
+        bx.errorbar([r["alpha"] for r in rows], [1e3 * r["mean_x"] for r in rows],
+                    yerr=[1e3 * r["se"] for r in rows], fmt="s-", color=color, capsize=3,
+                    label=f"{across} across")  # fmt: skip
+    bx.set_xscale("log")
+    bx.set_xlabel("the sand's artificial viscosity α")
+    bx.set_title("mean of 8 packings ± standard error")
+    bx.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(HERE / "sand_resolution.png", dpi=90)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--plot-only", action="store_true", help="redraw from the results file")
+    args = ap.parse_args()
+    runs = json.loads(RESULTS.read_text())["runs"] if RESULTS.exists() else []
+    if not args.plot_only:
+        runs = run_all(runs)
+    per_degree = slope()
+    table = summary(runs, per_degree)
+    for r in table:
+        print(f"{r['across']} across, α = {r['alpha']}: mean x {r['mean_x']:.5f} ± {r['se']:.5f} "
+              f"m over {r['count']} packings, {r['deg_from_finest']:+.2f}° of φ from "
+              f"{ACROSS[-1]} across at α = {ALPHA}")  # fmt: skip
+    RESULTS.write_text(json.dumps({"runs": runs, "summary": table}, indent=1) + "\n")
+    plot(runs, table, per_degree)
+
+
+if __name__ == "__main__":
+    main()
