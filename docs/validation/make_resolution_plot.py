@@ -113,6 +113,9 @@ def plot(runs: list[dict], table: list[dict], per_degree: float) -> None:
                     yerr=[1e3 * r["se"] for r in rows], fmt="s-", color=color, capsize=3,
                     label=f"{across} across")  # fmt: skip
     bx.set_xscale("log")
+    ticks = sorted({a for alphas in ALPHAS.values() for a in alphas})
+    bx.set_xticks(ticks, [f"{a:g}" for a in ticks])
+    bx.minorticks_off()
     bx.set_xlabel("the sand's artificial viscosity α")
     bx.set_title("mean of 8 packings ± standard error")
     bx.legend(fontsize=8)
