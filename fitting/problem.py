@@ -156,22 +156,28 @@ def make_problem(
 
 
 def checked(problem: Problem, values, margin: float = 1.5) -> Problem:
-    """``problem`` with room for the run at ``values`` [P]: the run is made once (forward), its
-    wall-image rows grown as ``jaxsand.simulate`` grows them, then given ``margin`` times the
-    rows it needed (the fit's other runs move particles elsewhere); any other raised flag is a
-    ``SimulationError`` that says what to change. A fit checks its start and its result."""
+    """``problem`` with room for the runs at ``values`` [P]: the run from each of its starts
+    (``start_states``) is made once (forward), its wall-image rows grown as ``jaxsand.simulate``
+    grows them, then the problem is given ``margin`` times the most rows any start needed (the
+    fit's other runs move particles elsewhere); any other raised flag is a ``SimulationError``
+    that says what to change. A fit checks its start; a run later in the fit that raises a flag
+    has NaN residuals (``fitting.runs.frames``), and the CLI's fit stops there with the error
+    (``check_run``)."""
     scene = problem.scene
     params = apply(scene.params, problem.parameters, jnp.asarray(values, jnp.float32))
     cfg = jax_only(scene.cfg)
-    while True:
-        s, nbrs, _ = ro.initialize_jit(scene.state, params, cfg)
-        *_, diag = ro.rollout_jit(s, nbrs, params, cfg, problem.n_steps, problem.save_every)
-        if errors.raised(diag) & IMAGE_OVERFLOW:
-            cfg = more_wall_rows(cfg, jax.tree.map(lambda a: np.max(np.asarray(a)), diag))
-            continue
-        errors.check(diag, cfg, "the fit's run")
-        break
-    rows = int(np.max(np.asarray(diag["densities"].wall_images)))
+    rows = 0
+    for k, state in enumerate(start_states(problem)):
+        where = "the fit's run" + (f", start {k}" if problem.starts > 1 else "")
+        while True:
+            s, nbrs, _ = ro.initialize_jit(state, params, cfg)
+            *_, diag = ro.rollout_jit(s, nbrs, params, cfg, problem.n_steps, problem.save_every)
+            if errors.raised(diag) & IMAGE_OVERFLOW:
+                cfg = more_wall_rows(cfg, jax.tree.map(lambda a: np.max(np.asarray(a)), diag))
+                continue
+            errors.check(diag, cfg, where)
+            break
+        rows = max(rows, int(np.max(np.asarray(diag["densities"].wall_images))))
     if rows * margin > cfg.neighbors.wall_capacity:
         most = (2**cfg.dim - 1) * cfg.capacity  # rows that can never overflow
         cfg = cfg.replace(neighbors={"wall_capacity": min(math.ceil(rows * margin), most)})
@@ -187,14 +193,18 @@ def check_run(problem: Problem, values) -> None:
     params = apply(scene.params, problem.parameters, jnp.asarray(values, jnp.float32))
     shown = ", ".join(f"{p.name} = {float(v):.4g} {p.unit}"
                       for p, v in zip(problem.parameters, values, strict=True))  # fmt: skip
-    if problem.starts == 1:
-        starts = [scene.state]
-    else:
-        stacked = jittered_starts(problem)
-        starts = [jax.tree.map(lambda a, k=k: a[k], stacked) for k in range(problem.starts)]
-    for k, state in enumerate(starts):
+    for k, state in enumerate(start_states(problem)):
         where = f"the fit's run at {shown}" + (f", start {k}" if problem.starts > 1 else "")
         check_frames(scene, params, problem.n_steps, problem.save_every, state, where)
+
+
+def start_states(problem: Problem) -> list:
+    """The States the problem's runs start from: the scene's own, or its ``problem.starts``
+    jittered starts (``jittered_starts``) one by one."""
+    if problem.starts == 1:
+        return [problem.scene.state]
+    stacked = jittered_starts(problem)
+    return [jax.tree.map(lambda a, k=k: a[k], stacked) for k in range(problem.starts)]
 
 
 def jittered_starts(problem: Problem):
