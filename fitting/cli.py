@@ -26,6 +26,7 @@ import os
 import sys
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -48,7 +49,7 @@ from .problem import (
     start_replicates,
 )
 from .profiles import centroid, smooth_runout
-from .runs import PACKING, check_frames, frames
+from .runs import PACKING, check_frames, frames, packings
 from .sweep import grid, parse_range, sweep
 from .targets import from_csv, from_run
 
@@ -115,6 +116,15 @@ def _add_commands(sub) -> None:
     sw.add_argument("--grid", action="append", required=True, metavar="NAME=LOW:HIGH:COUNT")
     sw.add_argument("-o", "--out", default="sweep", help="output folder (default: ./sweep)")
     sw.add_argument("--chunk", type=int, default=None, help="sets per vmapped batch (all)")
+    sw.add_argument(
+        "--packings",
+        type=int,
+        default=0,
+        metavar="K",
+        help="run every set from K disordered packings of the scene's particles (each moved by "
+        "up to 0.25 spacing) and write the mean of their measures, which has none of the square "
+        "lattice's steps along φ, at K times the runs (0: the scene's lattice)",
+    )
     sw.add_argument("-q", "--quiet", action="store_true", help="no progress")  # fmt: skip
 
 
@@ -172,11 +182,16 @@ def _target(path: str, scene):
     raise ValueError(f"target {path!r} is neither a run's output folder nor a CSV file")
 
 
+def _check_packings(count: int) -> None:
+    """A ValueError unless ``--packings`` is 0 or at least 2."""
+    if count == 1 or count < 0:
+        raise ValueError(f"--packings must be 0 or at least 2, got {count}")
+
+
 def _std_starts(std_starts: int | None, packings: int) -> int:
     """The jittered starts of the std (``--std-starts``): 8 by default, 0 with ``--packings``;
     a ValueError for a count of 1 or below 0, or for both given."""
-    if packings == 1 or packings < 0:
-        raise ValueError(f"--packings must be 0 or at least 2, got {packings}")
+    _check_packings(packings)
     if std_starts is None:
         return 0 if packings else 8
     if std_starts == 1 or std_starts < 0:
@@ -259,21 +274,39 @@ def fit(args: argparse.Namespace) -> int:
     return 0
 
 
-def observables(scene, values, parameters) -> dict[str, jnp.ndarray]:
+def observables(scene, values, parameters, starts=None) -> dict[str, jnp.ndarray]:
     """The sweep's measures of the scene's run to its duration with ``parameters`` at
     ``values`` [P]: the smooth runout, the centroid's x and the largest height of the sand (or
-    of the water in a scene without sand) at the end [m]."""
+    of the water in a scene without sand) at the end [m]; with ``starts`` (stacked States
+    [K, ...]), the mean of each measure over the runs from them."""
     kind = SAND if np.any(np.asarray(scene.state.kind) == SAND) else WATER
     n = scene.n_frames * scene.steps_per_frame
-    fr = frames(scene, fp.apply(scene.params, parameters, values), n, n)
-    x, k, m = fr.x[-1], fr.kind[-1], fr.mass[-1]
+    params = fp.apply(scene.params, parameters, values)
     up = scene.cfg.dim - 1
-    top = jnp.max(jnp.where(k == kind, x[:, up], -jnp.inf)) + 0.5 * scene.cfg.spacing
-    return {
-        "runout": smooth_runout(x, k, kind, scene.cfg.spacing) + 0.5 * scene.cfg.spacing,
-        "centroid_x": centroid(x, k, m, kind)[0],
-        "height": top - scene.cfg.lower[up],
-    }
+
+    def measures(state):
+        fr = frames(scene, params, n, n, state)
+        x, k, m = fr.x[-1], fr.kind[-1], fr.mass[-1]
+        top = jnp.max(jnp.where(k == kind, x[:, up], -jnp.inf)) + 0.5 * scene.cfg.spacing
+        return {
+            "runout": smooth_runout(x, k, kind, scene.cfg.spacing) + 0.5 * scene.cfg.spacing,
+            "centroid_x": centroid(x, k, m, kind)[0],
+            "height": top - scene.cfg.lower[up],
+        }
+
+    if starts is None:
+        return measures(scene.state)
+    return {name: jnp.mean(v) for name, v in jax.lax.map(measures, starts).items()}
+
+
+def _packing_starts(scene, count: int):
+    """The stacked States [K, ...] of ``count`` packings of the scene (``fitting.runs.packings``),
+    or None for 0; a ValueError for 1 or a negative count."""
+    _check_packings(count)
+    if not count:
+        return None
+    states = packings(scene.state, scene.cfg.spacing, count)
+    return jax.tree.map(lambda *a: jnp.stack(a), *states)
 
 
 def sweep_command(args: argparse.Namespace) -> int:
@@ -291,6 +324,7 @@ def sweep_command(args: argparse.Namespace) -> int:
                 raise ValueError(f"friction_angle must stay in (0, 90) degrees, got {lo:g}:{hi:g}")
             if lo < 0.0:
                 raise ValueError(f"{p.name} must be >= 0, got {lo:g}")
+        starts = _packing_starts(scene, args.packings)
     except (SceneError, ValueError) as e:
         return _fail(str(e))
     sets = grid(axes)
@@ -301,7 +335,8 @@ def sweep_command(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(f"sweep: {done}/{total} sets", flush=True)
 
-    result = sweep(lambda v: observables(scene, v, parameters), values, args.chunk, progress=show)
+    result = sweep(lambda v: observables(scene, v, parameters, starts), values, args.chunk,
+                   progress=show)  # fmt: skip
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     measures = list(result)
@@ -319,9 +354,13 @@ def sweep_command(args: argparse.Namespace) -> int:
         first = values[failed[0]]
         shown = ", ".join(f"{n} = {v:.4g}" for n, v in zip(names, first, strict=True))
         n = scene.n_frames * scene.steps_per_frame
+        params = fp.apply(scene.params, parameters, first)
+        count = args.packings or 1
         try:
-            check_frames(scene, fp.apply(scene.params, parameters, first), n, n,
-                         where=f"the sweep's run at {shown}")  # fmt: skip
+            for k in range(count):
+                state = None if starts is None else jax.tree.map(lambda a, k=k: a[k], starts)
+                at = f", packing {k}" if starts is not None else ""
+                check_frames(scene, params, n, n, state, f"the sweep's run at {shown}{at}")
         except SimulationError as e:
             return _fail(f"{failed.size} of {len(values)} sets have NaN rows in sweep.csv: {e}")
         return _fail(f"{failed.size} of {len(values)} sets have NaN rows in sweep.csv (the "

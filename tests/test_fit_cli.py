@@ -159,6 +159,32 @@ def test_sweep_writes_one_row_per_set_and_a_heatmap(files, tmp_path):
     assert (out / "heatmap.png").stat().st_size > 0
 
 
+def test_sweep_from_disordered_packings_writes_their_mean(files, tmp_path):
+    """``--packings 2``: each row holds the mean of the measures of the runs from the two
+    packings (``fitting.runs.packings``), which differ from each other and from the lattice's
+    run."""
+    import jax
+    import jax.numpy as jnp
+
+    from fitting import parameters as fp
+    from fitting.runs import packings
+
+    out = tmp_path / "sweep"
+    status = cli.main(["sweep", str(files["scene"]), "--grid", "cohesion=0:50:2", "--packings",
+                       "2", "-q", "-o", str(out)])  # fmt: skip
+    assert status == 0
+    rows = {float(r["cohesion [Pa]"]): r for r in csv.DictReader(open(out / "sweep.csv"))}
+    scene = load_scene(files["scene"])
+    parameters = fp.lookup("cohesion")
+    stack = lambda s: jax.tree.map(lambda a: a[None], s)  # noqa: E731  one start, stacked
+    one = jax.jit(lambda s: cli.observables(scene, jnp.asarray([50.0]), parameters, stack(s)))
+    each = [one(s)["runout"] for s in packings(scene.state, scene.cfg.spacing, 2)]
+    lattice = one(scene.state)["runout"]
+    print(f"runout at 50 Pa: packings {each}, lattice {lattice}")
+    assert float(rows[50.0]["runout [m]"]) == pytest.approx(float(np.mean(each)), rel=1e-4)
+    assert abs(float(each[0] - each[1])) > 1e-5 and abs(float(each[0] - lattice)) > 1e-5
+
+
 BAD = [
     (["fit", "{scene}", "--target", "{target}", "--params", "density"], "unknown parameter"),
     (["fit", "{scene}", "--target", "{target}", "--params", "cohesion,cohesion"], "named twice"),
@@ -197,6 +223,8 @@ BAD = [
     (["sweep", "{scene}", "--grid", "permeability=1e-10:1e-9:2"], "acts only in porous sand"),
     (["sweep", "{scene}", "--grid", "cohesion=-5:5:3"], ">= 0"),
     (["sweep", "{scene}", "--grid", "cohesion=0:5:3", "--grid", "cohesion=0:9:2"], "two --grid"),
+    (["sweep", "{scene}", "--grid", "cohesion=0:5:3", "--packings", "1"],
+     "--packings must be 0 or at least 2"),
     (["sweep", "{crowded}", "--grid", "cohesion=0:50:2"],
      "2 of 2 sets have NaN rows in sweep.csv: simulation stopped (the sweep's run at "
      "cohesion = 0)"),
