@@ -171,3 +171,38 @@ def test_return_map_is_finite_at_the_apex():
     assert np.all(np.isfinite(np.asarray(grid)))
     grads = jax.jit(jax.vmap(jax.grad(at_apex, argnums=(0, 1))))(phi, c)
     assert all(np.all(np.isfinite(np.asarray(g))) for g in grads)
+
+
+def test_floor_friction_on_the_whole_load():
+    """A bed at rest under its own weight, sliding along the floor at 1 m/s away from the side
+    walls: with SandConfig.wall_friction = "load" the floor's Coulomb friction on it is tan φ
+    times the floor's push on it (within 1 %), which is its weight within 5 %, at supports of
+    2.5, 3 and 4 spacings; with "contact" (the first layer alone) it is a share of that, which
+    falls as the support widens and the first layer carries less of the floor's load."""
+    dx, phi = 0.01, np.deg2rad(30.0)
+    x = lattice((30, 10), dx, origin=(0.35, 0.0), centred=True)
+    n = x.shape[0]
+    params = make_params(sand={"friction_angle": phi})
+    mass = float(params.sand.density) * dx**2
+    weight = n * mass * 9.81  # [N/m]
+    shares = {}
+    for support in (2.5, 3.0, 4.0):
+        for friction in ("contact", "load"):
+            cfg = box_config(2, 1.0, n + 4, dx, support * dx, 1e-5).replace(
+                neighbors={"capacity": 64}, sand={"wall_friction": friction}
+            )
+            state = fill_state(x, n + 4, SAND, mass, support * dx, v=np.tile([1.0, 0.0], (n, 1)))
+            state = state._replace(stress=ep.geostatic_stress(state, params, cfg))
+            nbr = build(state.x, state.alive, cfg).nbr
+            images = find_images(state.x, state.alive, state.h, cfg)
+            gravity = jnp.where(state.alive[:, None], jnp.asarray([0.0, -9.81]), 0.0)
+            forces, _ = ep.elastoplastic_forces(state, nbr, images, gravity, params, cfg)
+            drag = -float(jnp.sum(state.mass * forces.acceleration[:, 0]))
+            walls = ep.stress_acceleration(state, nbr, images, state.stress, params, cfg).walls
+            load = float(jnp.sum(state.mass * walls[:, 1]))
+            assert abs(load / weight - 1.0) < 0.05, (support, load / weight)
+            shares[support, friction] = drag / (np.tan(phi) * load)
+    for support in (2.5, 3.0, 4.0):
+        assert abs(shares[support, "load"] - 1.0) < 0.01, shares
+    assert shares[2.5, "contact"] > shares[3.0, "contact"] > shares[4.0, "contact"], shares
+    assert shares[4.0, "contact"] < 0.8, shares

@@ -118,6 +118,11 @@ MALFORMED = [
         "[sand] smooth_yield must be true or false, got 1",
     ),
     (
+        "wall friction",
+        _set("sand", {"wall_friction": "all"}),
+        "[sand] wall_friction must be one of 'contact', 'load', got 'all'",
+    ),
+    (
         "zero yield_temperature",
         _set("sand", {"yield_temperature": 0.0}),
         "[sand] yield_temperature must be > 0, got 0.0",

@@ -40,23 +40,31 @@ HERE = Path(__file__).parent
 L0, H0 = 0.2, 0.1
 
 
-def deposit(phi: float, across: int = 20, backend: str = "jax", jitter_key=None, packing=None,
-            alpha=None):  # fmt: skip
-    """(final state, spacing, the profiles [F, B] at every 0.1 s) of the collapse at ``phi``
-    [°], from the lattice, or from the disordered packing ``packing`` (a random key,
-    ``fitting.runs.PACKING``), either moved by 1e-3 spacing with ``jitter_key``; with the
-    sand's artificial viscosity ``alpha`` (default: the scene default)."""
+def column(phi: float, across: int = 20, backend: str = "jax", alpha=None, overrides=None):
+    """The scene of the a = 0.5 collapse at ``phi`` [°] and ``across`` particles across, with the
+    sand's artificial viscosity ``alpha`` (default: the scene default) and ``overrides``, a
+    {section: {key: value}} merged into the scene's sections (e.g. {"domain": {"support": 4}})."""
     dx = L0 / across
     sand = {"friction_angle": phi} | ({} if alpha is None else {"artificial_viscosity": alpha})
-    scene = load_scene(
-        {
-            "domain": {"dim": 2, "lower": [0, 0], "upper": [3 * L0, 1.25 * H0], "spacing": dx},
-            "time": {"duration": 1.0, "frame_every": 0.1},
-            "sand": sand,
-            "neighbors": {"backend": backend},
-            "body": [{"material": "sand", "shape": "box", "lower": [0, 0], "upper": [L0, H0]}],
-        }
-    )
+    sections = {
+        "domain": {"dim": 2, "lower": [0, 0], "upper": [3 * L0, 1.25 * H0], "spacing": dx},
+        "time": {"duration": 1.0, "frame_every": 0.1},
+        "sand": sand,
+        "neighbors": {"backend": backend},
+    }
+    for name, values in (overrides or {}).items():
+        sections[name] = sections.get(name, {}) | values
+    body = [{"material": "sand", "shape": "box", "lower": [0, 0], "upper": [L0, H0]}]
+    return load_scene(sections | {"body": body})
+
+
+def deposit(phi: float, across: int = 20, backend: str = "jax", jitter_key=None, packing=None,
+            alpha=None, overrides=None):  # fmt: skip
+    """(final state, spacing, the profiles [F, B] at every 0.1 s) of the collapse at ``phi``
+    [°] (``column``), from the lattice, or from the disordered packing ``packing`` (a random
+    key, ``fitting.runs.PACKING``), either moved by 1e-3 spacing with ``jitter_key``."""
+    dx = L0 / across
+    scene = column(phi, across, backend, alpha, overrides)
     state = scene.state
     if packing is not None:
         state = jittered(state, dx, PACKING, packing)

@@ -1,8 +1,8 @@
 """How the elastoplastic collapse converges with the resolution: mean x of the deposit of the
 a = 0.5 column of make_plastic_plots.py at φ = 30°, at 20, 30, 40 and 60 particles across, each
 over eight disordered packings (``fitting.runs.packings``: four from each of the seeds 0 and 1),
-with the sand's default artificial viscosity α = 0.1, and at 20 and 40 across with the other α of
-``ALPHAS``.
+with the sand's default artificial viscosity α = 0.1, and at 20, 30 and 40 across with the other α
+of ``ALPHAS``.
 
 Prints, for each resolution and α, the mean over the packings and its standard error, and its
 offset from the finest resolution at α = 0.1 in degrees of φ (mean x falls by
@@ -34,7 +34,7 @@ HERE = Path(__file__).parent
 RESULTS = HERE / "sand_resolution_results.json"
 ACROSS = (20, 30, 40, 60)
 ALPHA = 0.1  # the scene default
-ALPHAS = {20: (0.025, 0.05, 0.1, 0.2), 40: (0.05, 0.1, 0.2)}  # the viscosity series
+ALPHAS = {20: (0.025, 0.05, 0.1, 0.2), 30: (0.025, 0.05, 0.1), 40: (0.025, 0.05, 0.1, 0.2)}
 SEEDS = (0, 1)
 PACKINGS = 4  # packings per seed
 PHI = 30.0
@@ -107,7 +107,7 @@ def plot(runs: list[dict], table: list[dict], per_degree: float) -> None:
     ax.set_xlabel("particles across the column")
     ax.set_title(f"a = 0.5, φ = {PHI:.0f}°, α = {ALPHA}: the packings' runs (grey)")
     ax.legend(fontsize=8, loc="lower right")
-    for across, color in zip(ALPHAS, ("C0", "C3"), strict=False):
+    for across, color in zip(ALPHAS, ("C0", "C2", "C3"), strict=True):
         rows = sorted((r for r in table if r["across"] == across), key=lambda r: r["alpha"])
         bx.errorbar([r["alpha"] for r in rows], [1e3 * r["mean_x"] for r in rows],
                     yerr=[1e3 * r["se"] for r in rows], fmt="s-", color=color, capsize=3,

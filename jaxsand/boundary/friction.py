@@ -12,11 +12,12 @@ from ..sph.tensor import safe_norm
 WALL_CONTACT = 1.0
 
 
-def floor_friction(x, v, wall_acc, dt, friction, cfg: Config) -> jnp.ndarray:
+def floor_friction(x, v, wall_acc, dt, friction, cfg: Config, reach=None) -> jnp.ndarray:
     """Coulomb friction of sand against the box faces (Zhu & Bridson 2005's boundary friction).
 
     For each face (cfg.lower / cfg.upper of every axis, inward normal n) and each particle within
-    WALL_CONTACT · Δx of it, the normal impulse per unit mass this step is
+    ``reach`` [m] of it (default WALL_CONTACT · Δx; the support h reaches every particle the wall
+    images push, SandConfig.wall_friction = "load"), the normal impulse per unit mass this step is
         j_n = Δt · max(a_wall·n, 0) + max(−v·n, 0) · [x + Δt v crosses the face],
     the push of the wall images' pressure (``boundary.image_pressure_acceleration``) plus the
     approach velocity the wall will remove from a particle that would cross it. The tangential
@@ -27,7 +28,7 @@ def floor_friction(x, v, wall_acc, dt, friction, cfg: Config) -> jnp.ndarray:
     """
     lo = jnp.asarray(cfg.lower, x.dtype)
     hi = jnp.asarray(cfg.upper, x.dtype)
-    reach = WALL_CONTACT * cfg.spacing
+    reach = WALL_CONTACT * cfg.spacing if reach is None else reach
     out = v
     tangential = 1.0 - jnp.eye(cfg.dim, dtype=v.dtype)  # row a: the velocity off axis a
     for a in range(cfg.dim):

@@ -225,6 +225,7 @@ class PorousConfig:
 
 
 SAND_MODELS = ("elastoplastic", "clusters")
+WALL_FRICTIONS = ("contact", "load")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -238,15 +239,27 @@ class SandConfig:
                   calibration model (``physics.sand.elastoplastic``); "clusters": the thesis's
                   Zhu & Bridson switch with rigid clusters (``physics.sand.stage``)
     smooth_yield  relax the clusters model's Mohr–Coulomb switch into a sigmoid
+    wall_friction who feels the elastoplastic law's Coulomb friction on the box faces
+                  (``boundary.friction.floor_friction``): "contact", the particles within
+                  ``boundary.friction.WALL_CONTACT`` spacings of a face, each with its own push
+                  of the wall images (about 0.85 of the face's load at a support of 3 spacings);
+                  "load", every particle the wall images push, so the friction is μ times the
+                  face's whole load at any support (docs/validation/sand.md)
     """
 
     enabled: bool = True
     model: str = "elastoplastic"
     smooth_yield: bool = False
+    wall_friction: str = "contact"
 
     def __post_init__(self):
         if self.model not in SAND_MODELS:
             raise ValueError(f"SandConfig.model must be one of {SAND_MODELS}, got {self.model!r}")
+        if self.wall_friction not in WALL_FRICTIONS:
+            raise ValueError(
+                f"SandConfig.wall_friction must be one of {WALL_FRICTIONS}, "
+                f"got {self.wall_friction!r}"
+            )
 
     def replace(self, **changes) -> SandConfig:
         return dataclasses.replace(self, **changes)

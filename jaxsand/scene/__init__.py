@@ -29,6 +29,7 @@ from ..core.params import (
     DEFAULTS,
     PAIR_SUMS,
     SAND_MODELS,
+    WALL_FRICTIONS,
     Config,
     NeighborConfig,
     Params,
@@ -72,6 +73,7 @@ _SECTIONS = {
         "poisson_ratio",
         "artificial_viscosity",
         "smooth_yield",
+        "wall_friction",
         "yield_temperature",
         "porosity",
         "permeability",
@@ -170,6 +172,7 @@ def _build(data: dict, default_name: str, base: Path | None = None) -> Scene:
     if not poisson_ratio < 0.5:
         raise snd.fail("poisson_ratio", f"must be in [0, 0.5), got {poisson_ratio:g}")
     smooth_yield = snd.boolean("smooth_yield", False)
+    wall_friction = snd.choice("wall_friction", WALL_FRICTIONS, WALL_FRICTIONS[0])
     yield_temperature = snd.number("yield_temperature", None, positive=True)
     water = dict(
         density=rho_water,
@@ -254,7 +257,12 @@ def _build(data: dict, default_name: str, base: Path | None = None) -> Scene:
         backend=backend,
         pair_sum=pair_sum,
         neighbors=NeighborConfig(skin=skin),
-        sand=SandConfig(enabled=bool(np.any(kind == SAND)), model=model, smooth_yield=smooth_yield),
+        sand=SandConfig(
+            enabled=bool(np.any(kind == SAND)),
+            model=model,
+            smooth_yield=smooth_yield,
+            wall_friction=wall_friction,
+        ),
         water=bool(np.any(kind == WATER)) or porous_sand,
         colliders=field,
         porous=PorousConfig(enabled=porous_sand),

@@ -312,7 +312,8 @@ def elastoplastic_forces(
 ):
     """One step of the elastoplastic law (module docstring): nbr [C, K]; images the wall images;
     a_other [C, d] the accelerations that are not the sand's stress (gravity, damping, water;
-    sand rows read). Coulomb friction on the faces (μ = tan φ, ``boundary.friction``) acts on the
+    sand rows read). Coulomb friction on the faces (μ = tan φ, ``boundary.friction``; on the
+    first layer or on every particle the wall images push, SandConfig.wall_friction) acts on the
     velocity the forces predict, and the stress is updated with the velocity gradient of the
     velocity the step ends with. Returns (PlasticForces, PlasticReport).
 
@@ -330,7 +331,9 @@ def elastoplastic_forces(
     terms = stress_acceleration(state, nbr, images, total, params, cfg)
     acc = jnp.where(sand[:, None], a_other, 0.0) + terms.neighbors + terms.walls
     friction = jnp.tan(sp.friction_angle)
-    acc = acc + floor_friction(state.x, state.v + dt * acc, terms.walls, dt, friction, cfg) / dt
+    reach = cfg.support if cfg.sand.wall_friction == "load" else None
+    v_pred = state.v + dt * acc
+    acc = acc + floor_friction(state.x, v_pred, terms.walls, dt, friction, cfg, reach) / dt
     acc = jnp.where(sand[:, None], acc, 0.0)
 
     grad_v = velocity_gradient(state, nbr, images, state.v + dt * acc, params, cfg)
