@@ -8,7 +8,7 @@ Prints, for each resolution and α, the mean over the packings and its standard 
 offset from the finest resolution at α = 0.1 in degrees of φ (mean x falls by
 ``mean_x_per_degree`` m per degree around 30°, sand_packings_results.json). Every run's mean x
 is kept in sand_resolution_results.json as it is made, so a rerun makes only the runs that are
-missing. Draws docs/validation/sand_resolution.png. About an hour on two cores, most of it at 60
+missing. Draws docs/validation/sand_resolution.png. About 75 minutes on two cores, most of it at 60
 across.
 Usage: python docs/validation/make_resolution_plot.py [--plot-only]
 """
