@@ -36,6 +36,7 @@ two cores). Usage:
     python benchmarks/sand_gradients.py --points 25:0,30:100 --spacing 0.01    # a quick look
     python benchmarks/sand_gradients.py                                        # the 10 points
     python benchmarks/sand_gradients.py --points 35:0 --packings 4             # four packings
+    python benchmarks/sand_gradients.py --points 34:150 --packings 4 --wall-friction load
 """
 
 from __future__ import annotations
@@ -64,15 +65,22 @@ POINTS = "25:0,30:0,35:0,40:0,25:200,28:50,30:120,34:150,36:25,40:60"
 WITHIN = 0.25
 
 
-def column(spacing: float, aspect: float, duration: float, phi: float, c: float) -> dict:
-    """The column of aspect ``aspect`` at ``spacing``, (φ [°], c [Pa]), as a scene dict."""
+def column(spacing: float, aspect: float, duration: float, phi: float, c: float,
+           wall_friction: str = "contact") -> dict:  # fmt: skip
+    """The column of aspect ``aspect`` at ``spacing``, (φ [°], c [Pa]), the floor's friction
+    ``wall_friction`` ([sand] wall_friction), as a scene dict."""
     h0 = aspect * L0
     return {
         "name": "sand_column_fit_2d",
         "domain": {"dim": 2, "lower": [0, 0], "upper": [2.5 * L0, 1.25 * h0], "spacing": spacing},
         "time": {"duration": duration, "frame_every": 0.1},
         "water": {"speed_of_sound": 5.0 * math.sqrt(2.0 * G * h0)},
-        "sand": {"density": 1600.0, "friction_angle": phi, "cohesion": c},
+        "sand": {
+            "density": 1600.0,
+            "friction_angle": phi,
+            "cohesion": c,
+            "wall_friction": wall_friction,
+        },
         "body": [{"material": "sand", "shape": "box", "lower": [0, 0], "upper": [L0, h0]}],
         "output": {"formats": ["npz"], "preview": False},
     }
@@ -142,6 +150,8 @@ def main():
     ap.add_argument("--packings", type=int, default=0,
                     help="the loss of K disordered packings (fitting.runs.packings) for all three "
                     "figures, each reference start the packings moved by 1e-3 spacing")  # fmt: skip
+    ap.add_argument("--wall-friction", default="contact", choices=("contact", "load"),
+                    help="[sand] wall_friction of the column and its target")  # fmt: skip
     args = ap.parse_args()
     if args.starts < 1 or args.fit_starts < 1:
         ap.error("--starts and --fit-starts count runs: at least 1")
@@ -149,12 +159,15 @@ def main():
         ap.error("--packings sets the loss's starts; leave --fit-starts out")
     folder = Path(tempfile.mkdtemp())
     phi_t, c_t = (float(v) for v in args.target.split(":"))
-    truth = load_scene(column(args.spacing, args.aspect, args.duration, phi_t, c_t))
+    truth = load_scene(
+        column(args.spacing, args.aspect, args.duration, phi_t, c_t, args.wall_friction)
+    )
     driver.simulate(truth, folder / "target", progress=False)
     n_sand = int(np.sum(np.asarray(truth.state.kind) == SAND))
     print(f"{n_sand} particles, {truth.n_frames * truth.steps_per_frame} steps of "
           f"{truth.cfg.dt:.3g} s, target (φ, c) = ({phi_t:g}°, {c_t:g} Pa), the fit's secant "
-          f"from {args.fit_starts} start(s), {args.packings or 'no'} packings, "
+          f"from {args.fit_starts} start(s), {args.packings or 'no'} packings, wall friction "
+          f"{args.wall_friction!r}, "
           f"{jax.device_count()} device(s)")  # fmt: skip
     print("| φ [°] | c [Pa] | parameter | fit | plain | reference | the starts' secants "
           "| reference's standard error | fit / reference | plain / reference | horizon [s] "
@@ -163,7 +176,9 @@ def main():
     for pt in args.points.split(","):
         t0 = time.perf_counter()
         phi, c = (float(v) for v in pt.split(":"))
-        scene = load_scene(column(args.spacing, args.aspect, args.duration, phi, c))
+        scene = load_scene(
+            column(args.spacing, args.aspect, args.duration, phi, c, args.wall_friction)
+        )
         bins, width = profile_grid(scene)
         names = ("friction_angle", "cohesion") if c > 0 else ("friction_angle",)
         at = np.array([phi, c][: len(names)])
