@@ -123,6 +123,12 @@ MALFORMED = [
         "[sand] wall_friction must be one of 'contact', 'load', got 'all'",
     ),
     (
+        "wall friction of the clusters model",
+        _set("sand", {"model": "clusters", "wall_friction": "load"}),
+        "[sand] wall_friction ('load') applies to model = \"elastoplastic\" only; "
+        "leave it out with model = 'clusters'",
+    ),
+    (
         "zero yield_temperature",
         _set("sand", {"yield_temperature": 0.0}),
         "[sand] yield_temperature must be > 0, got 0.0",

@@ -173,6 +173,12 @@ def _build(data: dict, default_name: str, base: Path | None = None) -> Scene:
         raise snd.fail("poisson_ratio", f"must be in [0, 0.5), got {poisson_ratio:g}")
     smooth_yield = snd.boolean("smooth_yield", False)
     wall_friction = snd.choice("wall_friction", WALL_FRICTIONS, WALL_FRICTIONS[0])
+    if wall_friction != WALL_FRICTIONS[0] and model != "elastoplastic":
+        raise snd.fail(
+            "wall_friction",
+            f'({wall_friction!r}) applies to model = "elastoplastic" only; '
+            f"leave it out with model = {model!r}",
+        )
     yield_temperature = snd.number("yield_temperature", None, positive=True)
     water = dict(
         density=rho_water,
