@@ -1,15 +1,17 @@
 """How the elastoplastic collapse converges with the resolution: mean x of the deposit of the
-a = 0.5 column of make_plastic_plots.py at φ = 30°, at 20, 30, 40 and 60 particles across, each
-over eight disordered packings (``fitting.runs.packings``: four from each of the seeds 0 and 1),
-with the sand's default artificial viscosity α = 0.1, and at 20, 30 and 40 across with the other α
-of ``ALPHAS``.
+a = 0.5 column of make_plastic_plots.py at φ = 30°, at 20, 30, 40 and 60 particles across, with
+the sand's default artificial viscosity α = 0.1, and at 20, 30 and 40 across with the other α of
+``ALPHAS``: each case over disordered packings (``fitting.runs.packings``), four from each of the
+seeds 0 and 1, and at 20, 30 and 40 across with α = 0.1 four from each of the seeds 0 to 7
+(``SEEDS_AT_DEFAULT``), 32 packings, so that their offsets carry standard errors well below the
+0.5° of φ they are held to.
 
 Prints, for each resolution and α, the mean over the packings and its standard error, and its
 offset from the finest resolution at α = 0.1 in degrees of φ (mean x falls by
 ``mean_x_per_degree`` m per degree around 30°, sand_packings_results.json). Every run's mean x
 is kept in sand_resolution_results.json as it is made, so a rerun makes only the runs that are
 missing. Draws docs/validation/sand_resolution.png. About 75 minutes on two cores, most of it at 60
-across.
+across, and about 25 minutes more for the 32 packings of the default.
 Usage: python docs/validation/make_resolution_plot.py [--plot-only]
 """
 
@@ -36,6 +38,7 @@ ACROSS = (20, 30, 40, 60)
 ALPHA = 0.1  # the scene default
 ALPHAS = {20: (0.025, 0.05, 0.1, 0.2), 30: (0.025, 0.05, 0.1), 40: (0.025, 0.05, 0.1, 0.2)}
 SEEDS = (0, 1)
+SEEDS_AT_DEFAULT = tuple(range(8))  # 20, 30 and 40 across at ALPHA
 PACKINGS = 4  # packings per seed
 PHI = 30.0
 
@@ -52,12 +55,17 @@ def cases():
     ]
 
 
+def seeds(across: int, alpha: float) -> tuple[int, ...]:
+    """The seeds of a case's packings (PACKINGS from each)."""
+    return SEEDS_AT_DEFAULT if alpha == ALPHA and across in ALPHAS else SEEDS
+
+
 def run_all(runs: list[dict]) -> list[dict]:
     """``runs`` with every packing of every case made, each written to RESULTS as soon as it is
     done."""
     done = {(r["across"], r.get("alpha", ALPHA), r["seed"], r["packing"]) for r in runs}
     for across, alpha in cases():
-        for seed in SEEDS:
+        for seed in seeds(across, alpha):
             keys = jax.random.split(jax.random.PRNGKey(seed), PACKINGS)
             for n, key in enumerate(keys):
                 if (across, alpha, seed, n) in done:
@@ -87,6 +95,14 @@ def summary(runs: list[dict], per_degree: float) -> list[dict]:
     return out
 
 
+def log_growth(rows: list[dict]) -> tuple[float, float]:
+    """(b, a) of the least-squares line mean x = a + b ln(across) through the cases ``rows``,
+    each weighted by its standard error."""
+    n = np.log([r["across"] for r in rows])
+    x, w = np.array([r["mean_x"] for r in rows]), 1.0 / np.array([r["se"] for r in rows])
+    return tuple(np.polyfit(n, x, 1, w=w))
+
+
 def plot(runs: list[dict], table: list[dict], per_degree: float) -> None:
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(10.0, 3.8))
     half = 0.5e3 * abs(per_degree)
@@ -101,9 +117,17 @@ def plot(runs: list[dict], table: list[dict], per_degree: float) -> None:
              if r["across"] == across and r.get("alpha", ALPHA) == ALPHA]  # fmt: skip
         ax.plot([across] * len(x), x, "o", color="0.6", ms=3)
     rows = [r for r in table if r["alpha"] == ALPHA]
+    counts = "/".join(str(r["count"]) for r in rows)
     ax.errorbar([r["across"] for r in rows], [1e3 * r["mean_x"] for r in rows],
                 yerr=[1e3 * r["se"] for r in rows], fmt="s-", color="k", capsize=3,
-                label="mean of 8 packings ± standard error")  # fmt: skip
+                label=f"mean of {counts} packings ± standard error")  # fmt: skip
+    b, a = log_growth(rows)
+    n = np.array([0.9 * ACROSS[0], 1.4 * ACROSS[-1]])
+    ax.plot(n, 1e3 * (a + b * np.log(n)), "--", color="C1", lw=1,
+            label=f"{1e3 * b:.2f} mm × ln(across) + const", zorder=3)  # fmt: skip
+    ax.set_xscale("log")
+    ax.set_xticks(ACROSS, [str(n) for n in ACROSS])
+    ax.minorticks_off()
     ax.set_xlabel("particles across the column")
     ax.set_title(f"a = 0.5, φ = {PHI:.0f}°, α = {ALPHA}: the packings' runs (grey)")
     ax.legend(fontsize=8, loc="lower right")
@@ -117,7 +141,7 @@ def plot(runs: list[dict], table: list[dict], per_degree: float) -> None:
     bx.set_xticks(ticks, [f"{a:g}" for a in ticks])
     bx.minorticks_off()
     bx.set_xlabel("the sand's artificial viscosity α")
-    bx.set_title("mean of 8 packings ± standard error")
+    bx.set_title("mean of the packings ± standard error")
     bx.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(HERE / "sand_resolution.png", dpi=90)
@@ -136,6 +160,9 @@ def main():
         print(f"{r['across']} across, α = {r['alpha']}: mean x {r['mean_x']:.5f} ± {r['se']:.5f} "
               f"m over {r['count']} packings, {r['deg_from_finest']:+.2f}° of φ from "
               f"{ACROSS[-1]} across at α = {ALPHA}")  # fmt: skip
+    b, _ = log_growth([r for r in table if r["alpha"] == ALPHA])
+    print(f"α = {ALPHA}: mean x grows by {1e3 * b:.2f} mm per unit of ln(across), "
+          f"{b * np.log(2.0) / abs(per_degree):.2f}° of φ per doubling")
     RESULTS.write_text(json.dumps({"runs": runs, "summary": table}, indent=1) + "\n")
     plot(runs, table, per_degree)
 
