@@ -161,8 +161,10 @@ def main():
               f"m over {r['count']} packings, {r['deg_from_finest']:+.2f}° of φ from "
               f"{ACROSS[-1]} across at α = {ALPHA}")  # fmt: skip
     b, _ = log_growth([r for r in table if r["alpha"] == ALPHA])
-    print(f"α = {ALPHA}: mean x grows by {1e3 * b:.2f} mm per unit of ln(across), "
-          f"{b * np.log(2.0) / abs(per_degree):.2f}° of φ per doubling")
+    print(
+        f"α = {ALPHA}: mean x grows by {1e3 * b:.2f} mm per unit of ln(across), "
+        f"{b * np.log(2.0) / abs(per_degree):.2f}° of φ per doubling"
+    )
     RESULTS.write_text(json.dumps({"runs": runs, "summary": table}, indent=1) + "\n")
     plot(runs, table, per_degree)
 
