@@ -2,16 +2,16 @@
 a = 0.5 column of make_plastic_plots.py at φ = 30°, at 20, 30, 40 and 60 particles across, with
 the sand's default artificial viscosity α = 0.1, and at 20, 30 and 40 across with the other α of
 ``ALPHAS``: each case over disordered packings (``fitting.runs.packings``), four from each of the
-seeds 0 and 1, and at 20, 30 and 40 across with α = 0.1 four from each of the seeds 0 to 7
-(``SEEDS_AT_DEFAULT``), 32 packings, so that their offsets carry standard errors well below the
-0.5° of φ they are held to.
+seeds 0 and 1, and at 20, 30 and 40 across with the α of ``MANY_AT`` (the default, and the α
+whose offsets came out smallest over eight) four from each of the seeds 0 to 7, 32 packings, so
+that their offsets carry standard errors well below the 0.5° of φ they are held to.
 
 Prints, for each resolution and α, the mean over the packings and its standard error, and its
 offset from the finest resolution at α = 0.1 in degrees of φ (mean x falls by
 ``mean_x_per_degree`` m per degree around 30°, sand_packings_results.json). Every run's mean x
 is kept in sand_resolution_results.json as it is made, so a rerun makes only the runs that are
 missing. Draws docs/validation/sand_resolution.png. About 75 minutes on two cores, most of it at 60
-across, and about 25 minutes more for the 32 packings of the default.
+across, and about 25 minutes more for the 32 packings of each α of ``MANY_AT``.
 Usage: python docs/validation/make_resolution_plot.py [--plot-only]
 """
 
@@ -38,7 +38,8 @@ ACROSS = (20, 30, 40, 60)
 ALPHA = 0.1  # the scene default
 ALPHAS = {20: (0.025, 0.05, 0.1, 0.2), 30: (0.025, 0.05, 0.1), 40: (0.025, 0.05, 0.1, 0.2)}
 SEEDS = (0, 1)
-SEEDS_AT_DEFAULT = tuple(range(8))  # 20, 30 and 40 across at ALPHA
+MANY_AT = (0.05, ALPHA)  # the α with 32 packings at 20, 30 and 40 across
+MANY_SEEDS = tuple(range(8))
 PACKINGS = 4  # packings per seed
 PHI = 30.0
 
@@ -57,7 +58,7 @@ def cases():
 
 def seeds(across: int, alpha: float) -> tuple[int, ...]:
     """The seeds of a case's packings (PACKINGS from each)."""
-    return SEEDS_AT_DEFAULT if alpha == ALPHA and across in ALPHAS else SEEDS
+    return MANY_SEEDS if alpha in MANY_AT and across in ALPHAS else SEEDS
 
 
 def run_all(runs: list[dict]) -> list[dict]:
