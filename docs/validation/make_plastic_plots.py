@@ -64,12 +64,7 @@ def deposit(phi: float, across: int = 20, backend: str = "jax", jitter_key=None,
     [°] (``column``), from the lattice, or from the disordered packing ``packing`` (a random
     key, ``fitting.runs.PACKING``), either moved by 1e-3 spacing with ``jitter_key``."""
     dx = L0 / across
-    scene = column(phi, across, backend, alpha, overrides)
-    state = scene.state
-    if packing is not None:
-        state = jittered(state, dx, PACKING, packing)
-    if jitter_key is not None:
-        state = jittered(state, dx, 1e-3, jitter_key)
+    scene, state = start(phi, across, backend, jitter_key, packing, alpha, overrides)
     s, nbrs, diag = ro.initialize_jit(state, scene.params, scene.cfg)
     frames = []
     for _ in range(scene.n_frames):
@@ -77,6 +72,19 @@ def deposit(phi: float, across: int = 20, backend: str = "jax", jitter_key=None,
         check(diag, scene.cfg)
         frames.append(profile(s, dx))
     return s, dx, np.stack(frames)
+
+
+def start(phi: float, across: int = 20, backend: str = "jax", jitter_key=None, packing=None,
+          alpha=None, overrides=None):  # fmt: skip
+    """(scene, first state) of ``deposit``'s collapse, with the same arguments."""
+    dx = L0 / across
+    scene = column(phi, across, backend, alpha, overrides)
+    state = scene.state
+    if packing is not None:
+        state = jittered(state, dx, PACKING, packing)
+    if jitter_key is not None:
+        state = jittered(state, dx, 1e-3, jitter_key)
+    return scene, state
 
 
 def profile(s, dx):

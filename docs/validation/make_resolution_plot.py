@@ -8,7 +8,9 @@ that their offsets carry standard errors well below the 0.5° of φ they are hel
 
 Prints, for each resolution and α, the mean over the packings and its standard error, and its
 offset from the finest resolution at α = 0.1 in degrees of φ (mean x falls by
-``mean_x_per_degree`` m per degree around 30°, sand_packings_results.json). Every run's mean x
+``mean_x_per_degree`` m per degree around 30°, sand_packings_results.json), and two fits of
+mean x to the resolution at α = 0.1, growing as ln(across) and converging at first order (as
+1/across), each with its χ². Every run's mean x
 is kept in sand_resolution_results.json as it is made, so a rerun makes only the runs that are
 missing. Draws docs/validation/sand_resolution.png. About 75 minutes on two cores, most of it at 60
 across, and about 25 minutes more for the 32 packings of each α of ``MANY_AT``.
@@ -96,12 +98,19 @@ def summary(runs: list[dict], per_degree: float) -> list[dict]:
     return out
 
 
-def log_growth(rows: list[dict]) -> tuple[float, float]:
-    """(b, a) of the least-squares line mean x = a + b ln(across) through the cases ``rows``,
-    each weighted by its standard error."""
-    n = np.log([r["across"] for r in rows])
-    x, w = np.array([r["mean_x"] for r in rows]), 1.0 / np.array([r["se"] for r in rows])
-    return tuple(np.polyfit(n, x, 1, w=w))
+GROWTHS = {  # the two ways mean x may depend on the resolution n that the fits compare
+    "ln": (np.log, "{b:.2f} mm × ln(across) + const"),
+    "1/n": (lambda n: 1.0 / np.asarray(n), "{a:.2f} mm − {nb:.1f} mm / across"),
+}
+
+
+def growth_fit(rows: list[dict], growth: str) -> tuple[float, float, float]:
+    """(b, a, χ²) of the least-squares line mean x = a + b g(across) through the cases ``rows``,
+    each weighted by its standard error, with g of ``GROWTHS``."""
+    g = GROWTHS[growth][0]([r["across"] for r in rows])
+    x, se = np.array([r["mean_x"] for r in rows]), np.array([r["se"] for r in rows])
+    b, a = np.polyfit(g, x, 1, w=1.0 / se)
+    return b, a, float(np.sum(((x - a - b * g) / se) ** 2))
 
 
 def plot(runs: list[dict], table: list[dict], per_degree: float) -> None:
@@ -122,10 +131,11 @@ def plot(runs: list[dict], table: list[dict], per_degree: float) -> None:
     ax.errorbar([r["across"] for r in rows], [1e3 * r["mean_x"] for r in rows],
                 yerr=[1e3 * r["se"] for r in rows], fmt="s-", color="k", capsize=3,
                 label=f"mean of {counts} packings ± standard error")  # fmt: skip
-    b, a = log_growth(rows)
-    n = np.array([0.9 * ACROSS[0], 1.4 * ACROSS[-1]])
-    ax.plot(n, 1e3 * (a + b * np.log(n)), "--", color="C1", lw=1,
-            label=f"{1e3 * b:.2f} mm × ln(across) + const", zorder=3)  # fmt: skip
+    n = np.geomspace(0.9 * ACROSS[0], 1.4 * ACROSS[-1], 50)
+    for (growth, (g, label)), style in zip(GROWTHS.items(), ("--", ":"), strict=True):
+        b, a, chi2 = growth_fit(rows, growth)
+        text = label.format(a=1e3 * a, b=1e3 * b, nb=-1e3 * b) + f" (χ² {chi2:.2f})"
+        ax.plot(n, 1e3 * (a + b * g(n)), style, color="C1", lw=1, label=text, zorder=3)
     ax.set_xscale("log")
     ax.set_xticks(ACROSS, [str(n) for n in ACROSS])
     ax.minorticks_off()
@@ -161,11 +171,15 @@ def main():
         print(f"{r['across']} across, α = {r['alpha']}: mean x {r['mean_x']:.5f} ± {r['se']:.5f} "
               f"m over {r['count']} packings, {r['deg_from_finest']:+.2f}° of φ from "
               f"{ACROSS[-1]} across at α = {ALPHA}")  # fmt: skip
-    b, _ = log_growth([r for r in table if r["alpha"] == ALPHA])
-    print(
-        f"α = {ALPHA}: mean x grows by {1e3 * b:.2f} mm per unit of ln(across), "
-        f"{b * np.log(2.0) / abs(per_degree):.2f}° of φ per doubling"
-    )
+    rows = [r for r in table if r["alpha"] == ALPHA]
+    b, _, chi2 = growth_fit(rows, "ln")
+    print(f"α = {ALPHA}: mean x grows by {1e3 * b:.2f} mm per unit of ln(across), "
+          f"{b * np.log(2.0) / abs(per_degree):.2f}° of φ per doubling (χ² {chi2:.2f} over "
+          f"{len(rows) - 2} degrees of freedom)")  # fmt: skip
+    b, a, chi2 = growth_fit(rows, "1/n")
+    print(f"α = {ALPHA}: as a first-order error, mean x = {a:.5f} m {1e3 * b:+.1f} mm / across "
+          f"(χ² {chi2:.2f}); {ACROSS[2]} across lies {-b / ACROSS[2] / abs(per_degree):.2f}° of φ "
+          "short of that limit")  # fmt: skip
     RESULTS.write_text(json.dumps({"runs": runs, "summary": table}, indent=1) + "\n")
     plot(runs, table, per_degree)
 
