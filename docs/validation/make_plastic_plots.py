@@ -87,6 +87,15 @@ def start(phi: float, across: int = 20, backend: str = "jax", jitter_key=None, p
     return scene, state
 
 
+def saved_runs(results: Path, make) -> list[dict]:
+    """The runs kept in the JSON file ``results``, with those that ``make`` (runs → runs) adds to
+    them, unless the command line asks for ``--plot-only`` (a redraw from the file alone)."""
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--plot-only", action="store_true", help="redraw from the results file")
+    runs = json.loads(results.read_text())["runs"] if results.exists() else []
+    return runs if ap.parse_args().plot_only else make(runs)
+
+
 def profile(s, dx):
     bins = jnp.arange(0.0, 3 * L0, 0.005) + 0.0025
     return np.asarray(height_profile(s.x, s.kind, s.mass, SAND, 1600.0, bins, 2 * dx))

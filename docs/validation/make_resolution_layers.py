@@ -17,7 +17,6 @@ Usage: python docs/validation/make_resolution_layers.py [--plot-only]
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -28,7 +27,7 @@ import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from make_plastic_plots import H0, deposit, sand_x, start  # noqa: E402
+from make_plastic_plots import H0, deposit, sand_x, saved_runs, start  # noqa: E402
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "sand_resolution_layers_results.json"
@@ -152,12 +151,7 @@ def plot(table: list[dict]) -> None:
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--plot-only", action="store_true", help="redraw from the results file")
-    args = ap.parse_args()
-    runs = json.loads(RESULTS.read_text())["runs"] if RESULTS.exists() else []
-    if not args.plot_only:
-        runs = run_all(runs)
+    runs = saved_runs(RESULTS, run_all)
     table = [compare(runs, coarse, fine) for coarse, fine in COMPARISONS]
     for row in table:
         mm = {k: 1e3 * np.asarray(row[k]) for k in row if k not in ("coarse", "fine", "count")}

@@ -19,7 +19,6 @@ Usage: python docs/validation/make_resolution_plot.py [--plot-only]
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -30,7 +29,7 @@ import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from make_plastic_plots import deposit, sand_x  # noqa: E402
+from make_plastic_plots import deposit, sand_x, saved_runs  # noqa: E402
 
 from fitting.observables import mean_distance  # noqa: E402
 
@@ -159,12 +158,7 @@ def plot(runs: list[dict], table: list[dict], per_degree: float) -> None:
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--plot-only", action="store_true", help="redraw from the results file")
-    args = ap.parse_args()
-    runs = json.loads(RESULTS.read_text())["runs"] if RESULTS.exists() else []
-    if not args.plot_only:
-        runs = run_all(runs)
+    runs = saved_runs(RESULTS, run_all)
     per_degree = slope()
     table = summary(runs, per_degree)
     for r in table:
