@@ -92,8 +92,11 @@ def saved_runs(results: Path, make) -> list[dict]:
     them, unless the command line asks for ``--plot-only`` (a redraw from the file alone)."""
     ap = argparse.ArgumentParser()
     ap.add_argument("--plot-only", action="store_true", help="redraw from the results file")
+    plot_only = ap.parse_args().plot_only
+    if plot_only and not results.exists():
+        raise SystemExit(f"{results} does not exist: run without --plot-only to make its runs")
     runs = json.loads(results.read_text())["runs"] if results.exists() else []
-    return runs if ap.parse_args().plot_only else make(runs)
+    return runs if plot_only else make(runs)
 
 
 def profile(s, dx):
