@@ -4,7 +4,10 @@ time against the forward run, and peak memory against the number of steps.
 A 2D bed-and-column scene of about ``--particles`` elastoplastic sand particles runs ``--steps``
 steps (``fitting.runs.frames``, the JAX backend end to end, a Frame every ``--save-every`` steps);
 the loss is the smooth runout of the last frame, differentiated in the cohesion c. "gradient" is
-reverse mode (``jax.grad``, through the rollout's checkpoints); "tangent" is forward mode
+reverse mode (``jax.grad``) through a run for reverse mode (``frames(..., reverse=True)``: the
+States of as many last steps as fit ``fitting.runs.REVERSE_MEMORY_MB`` kept, the steps before
+checkpointed per frame and per step); "checkpointed" is reverse mode through the nested
+checkpoints alone (``reverse=False``); "tangent" is forward mode
 (``jax.jvp`` with a unit tangent: the same derivative, the way ``calibrate``'s default
 ``gradient="forward"`` computes its Jacobian, one tangent per parameter). The times come from one
 process that, after the warm-up of all three, runs the forward, the gradient and the tangent in
@@ -27,9 +30,10 @@ import time
 
 
 def runout_loss(particles: int, steps: int, save_every: int):
-    """(loss of the cohesion c [Pa], number of sand particles): the smooth runout of the last
-    frame of ``steps`` steps (a Frame every ``save_every``) of a 2D bed-and-column scene of about
-    ``particles`` elastoplastic particles, on the JAX backend end to end."""
+    """(loss of the cohesion c [Pa] and ``reverse``, number of sand particles): the smooth runout
+    of the last frame of ``steps`` steps (a Frame every ``save_every``) of a 2D bed-and-column
+    scene of about ``particles`` elastoplastic particles, on the JAX backend end to end, in a run
+    for reverse mode or not (``fitting.runs.frames``)."""
     import numpy as np
 
     from fitting.profiles import smooth_runout
@@ -49,19 +53,20 @@ def runout_loss(particles: int, steps: int, save_every: int):
         }
     )
 
-    def loss(c):
-        fr = frames(scene, with_leaf(scene.params, "sand.cohesion", c), steps, save_every)
+    def loss(c, reverse=False):
+        params = with_leaf(scene.params, "sand.cohesion", c)
+        fr = frames(scene, params, steps, save_every, reverse=reverse)
         return smooth_runout(fr.x[-1], fr.kind[-1], SAND, dx)
 
     return loss, int(np.sum(np.asarray(scene.state.kind) == SAND))
 
 
-MODES = ("forward", "gradient", "tangent")
+MODES = ("forward", "gradient", "checkpointed", "tangent")
 
 
 def measure(particles: int, steps: int, save_every: int, repeat: int, mode: str) -> dict:
-    """mode "forward" or "gradient": that function's peak memory [MB] after its warm-up and one
-    call; "times": the medians [s] of ``repeat`` calls of each, in turn after both warm-ups."""
+    """mode one of ``MODES``: that function's peak memory [MB] after its warm-up and one call;
+    "times": the medians [s] of ``repeat`` calls of each, in turn after all the warm-ups."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -69,7 +74,8 @@ def measure(particles: int, steps: int, save_every: int, repeat: int, mode: str)
     loss, n = runout_loss(particles, steps, save_every)
     fns = {
         "forward": jax.jit(loss),
-        "gradient": jax.jit(jax.grad(loss)),
+        "gradient": jax.jit(jax.grad(lambda c: loss(c, reverse=True))),
+        "checkpointed": jax.jit(jax.grad(loss)),
         "tangent": jax.jit(lambda c: jax.jvp(loss, (c,), (jnp.ones_like(c),))[1]),
     }
     if mode != "times":
@@ -96,6 +102,8 @@ def main():
     ap.add_argument("--times", default=None, help="the step counts to time (default: --steps)")
     ap.add_argument("--save-every", type=int, default=100)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--modes", default=",".join(MODES),
+                    help="the modes whose peak memory to measure (default: all)")  # fmt: skip
     ap.add_argument("--one", nargs=2, metavar=("STEPS", "MODE"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one:
@@ -105,23 +113,23 @@ def main():
     rows = []
     timed = {int(s) for s in (args.times or args.steps).split(",")}
     for steps in (int(s) for s in args.steps.split(",")):
-        for mode in ("times", *MODES) if steps in timed else MODES:
+        peaks = args.modes.split(",")
+        for mode in ("times", *peaks) if steps in timed else peaks:
             cmd = [sys.executable, __file__, "--particles", str(args.particles),
                    "--save-every", str(args.save_every), "--repeat", str(args.repeat),
                    "--one", str(steps), mode]  # fmt: skip
             out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
             rows.append(json.loads(out.strip().splitlines()[-1]))
             print(rows[-1], flush=True)
-    print("\n| steps | forward [s] | reverse [s] | reverse / forward | tangent [s] | "
-          "tangent / forward | forward MB | reverse MB | tangent MB |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("\n| steps | mode | time [s] | / forward | peak RSS [MB] |")
+    print("|---|---|---:|---:|---:|")
     for steps in sorted({r["steps"] for r in rows}):
         of = {r["mode"]: r for r in rows if r["steps"] == steps}
         t = of.get("times", {k: math.nan for k in MODES})
-        print(f"| {steps} | {t['forward']:.2f} | {t['gradient']:.2f} | "
-              f"{t['gradient'] / t['forward']:.2f} | {t['tangent']:.2f} | "
-              f"{t['tangent'] / t['forward']:.2f} | {of['forward']['mb']:.0f} | "
-              f"{of['gradient']['mb']:.0f} | {of['tangent']['mb']:.0f} |")  # fmt: skip
+        for mode in MODES:
+            mb = of.get(mode, {"mb": math.nan})["mb"]
+            print(f"| {steps} | {mode} | {t[mode]:.2f} | {t[mode] / t['forward']:.2f} | "
+                  f"{mb:.0f} |")  # fmt: skip
     print(f"({rows[0]['particles']} particles)")
 
 

@@ -4,7 +4,11 @@ of one named parameter, ready for ``jax.grad``, ``jax.vmap`` and ``gradient_chec
 Value and gradient come from the same arithmetic: the runs here use the JAX backend end to end
 (``jaxsand.backends.jax_only``). A rollout saves a Frame every ``save_every`` steps and is
 checkpointed per frame and per step (``jaxsand.rollout.rollout``), so the memory of a
-reverse-mode gradient grows with the frames plus the steps of one frame.
+reverse-mode gradient grows with the frames plus the steps of one frame. A run for reverse mode
+alone (``reverse=True``: ``jax.grad``, ``calibrate``'s ``gradient="reverse"``, ``gradient_check``)
+also keeps the States of its last steps, up to ``REVERSE_MEMORY_MB``, so that reverse mode runs
+those steps twice forward instead of three times (``jaxsand.rollout.kept_rollout``); forward mode
+(``jax.jvp``, ``jax.jacfwd``) cannot go through such a run.
 """
 
 from __future__ import annotations
@@ -22,10 +26,15 @@ from jaxsand.core.params import Params, with_leaf
 from jaxsand.core.state import Frame, State
 from jaxsand.scene import Scene
 
+REVERSE_MEMORY_MB = 512.0  # the States a run for reverse mode keeps (``frames``), at most [MiB]
 
-def frames(scene: Scene, params: Params, n_steps: int, save_every: int, state: State = None):
+
+def frames(scene: Scene, params: Params, n_steps: int, save_every: int, state: State = None,
+           reverse: bool = False):  # fmt: skip
     """The Frames [F, C, ...] of ``n_steps`` steps of ``scene`` with ``params`` (one every
     ``save_every`` steps; F = n_steps/save_every), from ``state`` (default: the scene's).
+    ``reverse``: a run for reverse mode, which keeps the States of as many of its last steps as
+    fit in ``REVERSE_MEMORY_MB`` (module docstring).
 
     A run that raised a diagnostics flag (a neighbor list or the wall images out of room, a
     non-finite state, ...: ``jaxsand.core.diagnostics.FLAGS``) returns NaN frames
@@ -33,8 +42,9 @@ def frames(scene: Scene, params: Params, n_steps: int, save_every: int, state: S
     ``check_frames`` says which flag and what to change."""
     cfg = jax_only(scene.cfg)
     start = scene.state if state is None else state
+    kept = ro.kept_steps_within(start, n_steps, save_every, REVERSE_MEMORY_MB) if reverse else 0
     s, nbrs, first = ro.initialize(start, params, cfg)
-    _, _, out, diags = ro.rollout(s, nbrs, params, cfg, n_steps, save_every)
+    _, _, out, diags = ro.rollout(s, nbrs, params, cfg, n_steps, save_every, kept)
     return poisoned(out, jnp.any(flags(first) != 0) | jnp.any(flags(diags) != 0))
 
 
@@ -90,17 +100,19 @@ def parameter_loss(
     n_steps: int,
     save_every: int,
     starts: Sequence[State] | None = None,
+    reverse: bool = False,
 ) -> Callable:
     """θ -> the mean over ``starts`` (default: the scene's own state) of loss(frames) for the run
     whose Params leaf ``path`` (e.g. ``"sand.cohesion"``) is θ (in the leaf's units: radians,
-    Pa). ``loss`` maps the stacked Frames of a run to a scalar."""
+    Pa). ``loss`` maps the stacked Frames of a run to a scalar. ``reverse``: runs for reverse
+    mode (``frames``)."""
     states = [scene.state] if starts is None else list(starts)
 
     def of(theta):
         params = with_leaf(scene.params, path, theta)
         total = 0.0
         for s in states:
-            total = total + loss(frames(scene, params, n_steps, save_every, s))
+            total = total + loss(frames(scene, params, n_steps, save_every, s, reverse))
         return total / len(states)
 
     return of
