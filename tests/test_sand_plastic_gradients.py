@@ -93,10 +93,10 @@ def test_step_compiles_once_for_new_params_and_vmaps():
 
 def test_kept_states_give_the_checkpointed_gradient_and_vmap():
     """Reverse mode through a rollout whose last steps keep their States
-    (``rollout.kept_rollout``: their neighbor lists rebuilt from the kept States) equals reverse
-    mode through the nested checkpoints, in φ and c, over the first 0.12 s of a collapse whose
-    kept steps rebuild their lists; a new c does not recompile the jitted gradient; a vmapped
-    batch of two cohesions gives the two single gradients."""
+    (``rollout.kept_rollout``: their neighbor lists rebuilt from the kept States), vmapped over
+    two (φ, c), equals reverse mode through the nested checkpoints in φ and c, run by run, over
+    the first 0.12 s of a collapse whose kept steps rebuild their lists; new values do not
+    recompile it."""
     scene = small_collapse(100.0)
     bins = jnp.arange(0.0, 0.24, DX) + 0.5 * DX
     every = round(0.03 / scene.cfg.dt)
@@ -111,18 +111,14 @@ def test_kept_states_give_the_checkpointed_gradient_and_vmap():
         value = jnp.sum(profiles(fr, bins) ** 2) + jnp.sum(s.v**2)
         return value, diags["neighbors"].rebuilds
 
-    theta = jnp.asarray([np.deg2rad(30.0), 100.0])
-    checkpointed, _ = jax.jit(jax.grad(lambda t: loss(t, 0), has_aux=True))(theta)
-    fn = jax.jit(jax.grad(lambda t: loss(t, kept), has_aux=True))
-    grad, rebuilds = fn(theta)
-    assert int(np.sum(np.asarray(rebuilds)[-3:])) > 1  # the kept steps rebuild their lists
-    assert np.all(np.abs(np.asarray(checkpointed)) > 0)
-    np.testing.assert_allclose(np.asarray(grad), np.asarray(checkpointed), rtol=1e-4)
-
+    thetas = jnp.asarray([[np.deg2rad(30.0), 100.0], [np.deg2rad(28.0), 60.0]])
+    checkpointed = jax.jit(jax.grad(lambda t: loss(t, 0), has_aux=True))
+    single = np.stack([np.asarray(checkpointed(t)[0]) for t in thetas])
+    fn = jax.jit(jax.vmap(jax.grad(lambda t: loss(t, kept), has_aux=True)))
+    batch, rebuilds = fn(thetas)
+    assert np.all(np.sum(np.asarray(rebuilds)[:, -3:], axis=1) > 1)  # in the kept steps
+    assert np.all(np.abs(single) > 0) and not np.allclose(single[0], single[1])
+    np.testing.assert_allclose(np.asarray(batch), single, rtol=1e-4)
     size = fn._cache_size()
-    theta2 = jnp.asarray([np.deg2rad(30.0), 140.0])
-    other, _ = fn(theta2)
+    fn(thetas + jnp.asarray([0.01, 5.0]))
     assert fn._cache_size() == size
-    assert not np.allclose(np.asarray(other), np.asarray(grad))
-    batch = np.asarray(jax.vmap(fn)(jnp.stack([theta, theta2]))[0])
-    np.testing.assert_allclose(batch, np.stack([grad, other]), rtol=1e-4)
