@@ -4,7 +4,7 @@ A derivative can match a 1e-8 finite difference and still be useless to an optim
 long collapse the loss is rough on small scales, and the derivative is the slope of the roughness.
 What a descent needs is the slope over the steps it takes. ``gradient_check`` prints the
 derivative of a loss with respect to one scalar parameter (reverse mode, or forward mode as
-``calibrate``'s default ``gradient="forward"`` takes it: the same derivative, at about 2.7–3.4
+``calibrate``'s default ``gradient="forward"`` takes it: the same derivative, at about 2.7–3.5
 forward runs through a long rollout against reverse mode's 3.6–4.2 through runs for reverse mode,
 ``fitting.runs.parameter_loss(..., reverse=True)``, and 4.3–4.9 through runs without,
 docs/benchmarks.md) beside the secant slopes
