@@ -10,8 +10,8 @@ checkpointed per frame and per step); "checkpointed" is reverse mode through the
 checkpoints alone (``reverse=False``); "tangent" is forward mode
 (``jax.jvp`` with a unit tangent: the same derivative, the way ``calibrate``'s default
 ``gradient="forward"`` computes its Jacobian, one tangent per parameter). The times come from one
-process that, after the warm-up of all three, runs the forward, the gradient and the tangent in
-turn ``--repeat`` times: their medians and the ratios of the medians, measured side by side (the
+process that, after the warm-up of all four, runs the forward, the two gradients and the tangent
+in turn ``--repeat`` times: their medians and the ratios of the medians, measured side by side (the
 forward's time moves by up to ±15 % between processes). The peak resident memory (ru_maxrss) of
 each comes from a fresh process of its own, which runs it once after its warm-up.
 

@@ -5,10 +5,11 @@ Value and gradient come from the same arithmetic: the runs here use the JAX back
 (``jaxsand.backends.jax_only``). A rollout saves a Frame every ``save_every`` steps and is
 checkpointed per frame and per step (``jaxsand.rollout.rollout``), so the memory of a
 reverse-mode gradient grows with the frames plus the steps of one frame. A run for reverse mode
-alone (``reverse=True``: ``jax.grad``, ``calibrate``'s ``gradient="reverse"``, ``gradient_check``)
-also keeps the States of its last steps, up to ``REVERSE_MEMORY_MB``, so that reverse mode runs
-those steps twice forward instead of three times (``jaxsand.rollout.kept_rollout``); forward mode
-(``jax.jvp``, ``jax.jacfwd``) cannot go through such a run.
+alone (``reverse=True``, for ``jax.grad`` and ``gradient_check``'s reverse mode) also keeps the
+States of its last steps, up to ``REVERSE_MEMORY_MB``, so that reverse mode runs those steps
+twice forward instead of three times (``jaxsand.rollout.kept_rollout``); forward mode
+(``jax.jvp``, ``jax.jacfwd``) cannot go through such a run, so ``calibrate``, whose std takes a
+forward-mode Jacobian under every ``gradient``, runs without.
 """
 
 from __future__ import annotations
