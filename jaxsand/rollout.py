@@ -66,6 +66,12 @@ def advance(state: State, nbrs: NeighborList, params: Params, cfg: Config, n_ste
     return state, nbrs, diag
 
 
+def _check_frames(n_steps: int, save_every: int) -> None:
+    """ValueError unless a Frame every ``save_every`` steps divides ``n_steps``."""
+    if n_steps % save_every:
+        raise ValueError(f"n_steps ({n_steps}) must be a multiple of save_every ({save_every})")
+
+
 def rollout(state: State, nbrs, params: Params, cfg: Config, n_steps: int, save_every: int,
             kept_steps: int = 0):  # fmt: skip
     """Pure rollout: ``n_steps`` steps, a Frame every ``save_every`` steps.
@@ -78,8 +84,7 @@ def rollout(state: State, nbrs, params: Params, cfg: Config, n_steps: int, save_
     through them. Returns (final state, final nbrs, frames: a Frame stacked over frames
     [F, C, ...], diagnostics [F]).
     """
-    if n_steps % save_every:
-        raise ValueError(f"n_steps ({n_steps}) must be a multiple of save_every ({save_every})")
+    _check_frames(n_steps, save_every)
     if kept_steps % save_every or not 0 <= kept_steps <= n_steps:
         raise ValueError(f"kept_steps ({kept_steps}) must be a multiple of save_every "
                          f"({save_every}) from 0 to n_steps ({n_steps})")  # fmt: skip
@@ -118,8 +123,7 @@ def _frames_and_kept(state: State, nbrs, params: Params, cfg: Config, n_steps: i
     step [F, S, C, ...] and the step (0 … n_steps − 1) whose input State its neighbor list was
     built from [F, S] (−1: the list the rollout started with). A step's neighbor stage rebuilds
     from the step's input State (``neighbors.refresh``)."""
-    if n_steps % save_every:
-        raise ValueError(f"n_steps ({n_steps}) must be a multiple of save_every ({save_every})")
+    _check_frames(n_steps, save_every)
 
     def one_step(carry, _):
         s, n, d, built, k = carry
